@@ -1,0 +1,89 @@
+//! `oflow`: the command-line interface. The only place (with xtask) that reads argv and the
+//! environment; every command is a thin layer over the library crates.
+//!
+//! Output convention: progress bars and human-readable reports go to stderr; with `--json` a
+//! command writes only JSON to stdout. Listings (`oflow sim tasks`) print their lines to
+//! stdout.
+
+mod dataset_cmd;
+mod sim_cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "oflow",
+    version,
+    about = "OFlow: object-aware temporal foresight for VLA policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The embedded tabletop simulator: tasks, demonstrations, renders, expert evaluation.
+    #[command(subcommand)]
+    Sim(sim_cmd::SimCommand),
+    /// LeRobot-format datasets.
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCommand),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(cmd) => sim_cmd::run(cmd),
+        Command::Dataset(cmd) => dataset_cmd::run(cmd),
+    };
+    if let Err(err) = result {
+        // One line: the cause chain joined by ": ".
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+/// A progress bar on stderr with ETA (hidden when stderr is not a terminal).
+pub(crate) fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} eta {eta} {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+/// Encode RGB8 as PNG and write it atomically.
+pub(crate) fn write_png(
+    path: &std::path::Path,
+    width: u32,
+    height: u32,
+    rgb: &[u8],
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let png = oflow_data::encode_png(width, height, rgb).map_err(anyhow::Error::msg)?;
+    oflow_core::artifact::write_atomic(path, &png)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Tile equally sized RGB8 images into a grid with `columns` columns.
+pub(crate) fn tile(images: &[(u32, u32, &[u8])], columns: usize) -> (u32, u32, Vec<u8>) {
+    let (w, h) = (images[0].0 as usize, images[0].1 as usize);
+    let columns = columns.min(images.len()).max(1);
+    let rows = images.len().div_ceil(columns);
+    let (tw, th) = (w * columns, h * rows);
+    let mut out = vec![0u8; tw * th * 3];
+    for (k, (_, _, rgb)) in images.iter().enumerate() {
+        let (cx, cy) = ((k % columns) * w, (k / columns) * h);
+        for y in 0..h {
+            let src = &rgb[y * w * 3..(y + 1) * w * 3];
+            let dst = ((cy + y) * tw + cx) * 3;
+            out[dst..dst + w * 3].copy_from_slice(src);
+        }
+    }
+    (tw as u32, th as u32, out)
+}

@@ -1,0 +1,360 @@
+//! `oflow sim ...`: list tasks, collect demonstrations, render episodes, evaluate experts.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
+use oflow_sim::{
+    ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, Env, EnvConfig, Expert, Perturbation, PerturbationKind,
+    STATE_NAMES, Task,
+};
+use serde_json::json;
+
+#[derive(Subcommand)]
+pub enum SimCommand {
+    /// Print one task per line: name, then a short description.
+    Tasks {
+        /// Print a JSON array instead.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Record scripted-expert demonstrations as a LeRobot v2.1 dataset.
+    Collect(CollectArgs),
+    /// Render an expert episode as a PNG strip or (for a .gif path) an animated GIF.
+    Render(RenderArgs),
+    /// Success rate of the scripted expert, with a 95 % Wilson interval.
+    EvalExpert(EvalArgs),
+}
+
+#[derive(Args)]
+pub struct PerturbArgs {
+    /// Perturbation axis: camera, robot, language, light, background, noise, layout.
+    #[arg(long)]
+    perturbation: Option<String>,
+    /// Perturbation strength (0 none, 1 the documented full range).
+    #[arg(long, default_value_t = 1.0)]
+    strength: f32,
+}
+
+impl PerturbArgs {
+    fn parse(&self) -> Result<Option<Perturbation>> {
+        self.perturbation
+            .as_deref()
+            .map(|p| {
+                Ok(Perturbation::new(
+                    p.parse::<PerturbationKind>()?,
+                    self.strength,
+                ))
+            })
+            .transpose()
+    }
+}
+
+#[derive(Args)]
+pub struct CollectArgs {
+    /// Task name, a comma-separated list, or `all`.
+    #[arg(long)]
+    task: String,
+    /// Successful episodes to record per task.
+    #[arg(long)]
+    episodes: usize,
+    /// First episode seed; episode k of a task uses seed + k (failed expert runs are skipped
+    /// and the next seed is tried).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output dataset folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
+    size: u32,
+    /// Replace an existing output folder (only once the new dataset is complete).
+    #[arg(long)]
+    overwrite: bool,
+    /// Print a JSON summary to stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// Task name.
+    #[arg(long)]
+    task: String,
+    /// Episode seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output file: `.gif` for an animation, anything else for a PNG strip.
+    #[arg(long)]
+    out: PathBuf,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
+    size: u32,
+    /// Frames in a PNG strip.
+    #[arg(long, default_value_t = 8)]
+    frames: usize,
+    #[command(flatten)]
+    perturb: PerturbArgs,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Task name, a comma-separated list, or `all`.
+    #[arg(long)]
+    task: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// First episode seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    perturb: PerturbArgs,
+    /// Print JSON to stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Tasks { json } => {
+            if json {
+                let tasks: Vec<_> = Task::ALL
+                    .iter()
+                    .map(|t| json!({"name": t.name(), "description": t.description(), "step_limit": t.step_limit()}))
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&tasks)?);
+            } else {
+                for t in Task::ALL {
+                    println!("{:<14} {}", t.name(), t.description());
+                }
+            }
+            Ok(())
+        }
+        SimCommand::Collect(args) => collect(args),
+        SimCommand::Render(args) => render(args),
+        SimCommand::EvalExpert(args) => eval_expert(args),
+    }
+}
+
+pub fn parse_tasks(spec: &str) -> Result<Vec<Task>> {
+    if spec == "all" {
+        return Ok(Task::ALL.to_vec());
+    }
+    spec.split(',')
+        .map(|s| s.trim().parse::<Task>().map_err(Into::into))
+        .collect()
+}
+
+/// Run the expert on one episode, recording (observation, action) frames.
+fn record_episode(config: &EnvConfig) -> Result<(bool, String, Vec<FrameRecord>)> {
+    let mut env = Env::new(config.clone())?;
+    let mut expert = Expert::new(config);
+    let mut frames = Vec::new();
+    while !env.done() {
+        let obs = env.observation();
+        let action = expert.act(&env);
+        frames.push(FrameRecord {
+            images: vec![obs.image.rgb],
+            state: obs.state.to_vec(),
+            action: action.to_vec(),
+        });
+        env.step(action)?;
+    }
+    Ok((env.success(), env.instruction().to_string(), frames))
+}
+
+fn collect(args: CollectArgs) -> Result<()> {
+    let tasks = parse_tasks(&args.task)?;
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let spec = DatasetSpec {
+        fps: CONTROL_HZ,
+        robot_type: "oflow-sim-planar-gripper".into(),
+        cameras: vec![CameraSpec {
+            name: CAMERA_NAME.into(),
+            height: args.size,
+            width: args.size,
+        }],
+        state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
+        action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+    };
+    let mut writer = DatasetWriter::create(&args.out, spec, args.overwrite)
+        .with_context(|| format!("creating dataset {}", args.out.display()))?;
+    let bar = crate::progress((tasks.len() * args.episodes) as u64, "collect");
+    let mut provenance = Vec::new();
+    let mut skipped = Vec::new();
+    for task in &tasks {
+        let mut seed = args.seed;
+        let mut recorded = 0;
+        while recorded < args.episodes {
+            if seed >= args.seed + 2 * args.episodes as u64 + 10 {
+                bail!(
+                    "the {task} expert failed too often (seeds {skipped:?}); nothing was written"
+                );
+            }
+            let config = EnvConfig::new(*task, seed).with_image_size(args.size);
+            let (success, instruction, frames) = record_episode(&config)?;
+            if success {
+                writer.add_episode(&instruction, &frames)?;
+                provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": seed, "length": frames.len()}));
+                recorded += 1;
+                bar.inc(1);
+                bar.set_message(format!("{task} seed {seed}"));
+            } else {
+                skipped.push(json!({"task": task.name(), "seed": seed}));
+            }
+            seed += 1;
+        }
+    }
+    bar.finish_and_clear();
+    let meta = json!({
+        "generator": "oflow-sim",
+        "version": env!("CARGO_PKG_VERSION"),
+        "image_size": args.size,
+        "control_hz": CONTROL_HZ,
+        "state_names": STATE_NAMES,
+        "action_names": ACTION_NAMES,
+        "episodes": provenance,
+        "skipped_failed_expert_runs": skipped,
+    });
+    writer.write_meta_file(
+        "oflow_sim.json",
+        serde_json::to_string_pretty(&meta)?.as_bytes(),
+    )?;
+    let episodes = writer.episodes();
+    let out = writer.finish()?;
+    let frames: u64 = meta["episodes"].as_array().map_or(0, |e| {
+        e.iter().map(|e| e["length"].as_u64().unwrap_or(0)).sum()
+    });
+    if args.json {
+        println!(
+            "{}",
+            json!({"out": out, "episodes": episodes, "frames": frames, "skipped": skipped.len()})
+        );
+    } else {
+        eprintln!(
+            "wrote {episodes} episodes ({frames} frames) to {}; skipped {} failed expert runs",
+            out.display(),
+            skipped.len()
+        );
+    }
+    Ok(())
+}
+
+fn render(args: RenderArgs) -> Result<()> {
+    let task: Task = args.task.parse()?;
+    let mut config = EnvConfig::new(task, args.seed).with_image_size(args.size);
+    if let Some(p) = args.perturb.parse()? {
+        config = config.with_perturbation(p);
+    }
+    let mut env = Env::new(config.clone())?;
+    let mut expert = Expert::new(&config);
+    let mut frames = vec![env.render()];
+    while !env.done() {
+        let action = expert.act(&env);
+        env.step(action)?;
+        frames.push(env.render());
+    }
+    let is_gif = args
+        .out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("gif"));
+    if is_gif {
+        write_gif(&args.out, &frames)?;
+    } else {
+        let n = args.frames.clamp(1, frames.len());
+        let picks: Vec<_> = (0..n)
+            .map(|k| &frames[k * (frames.len() - 1) / (n - 1).max(1)])
+            .map(|f| (f.width, f.height, f.rgb.as_slice()))
+            .collect();
+        let (w, h, rgb) = crate::tile(&picks, n);
+        crate::write_png(&args.out, w, h, &rgb)?;
+    }
+    eprintln!(
+        "{}: \"{}\", {} steps, success {}; wrote {}",
+        task,
+        env.instruction(),
+        env.step_count(),
+        env.success(),
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn write_gif(path: &Path, frames: &[oflow_sim::Image]) -> Result<()> {
+    let (w, h) = (frames[0].width as u16, frames[0].height as u16);
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = gif::Encoder::new(&mut bytes, w, h, &[])?;
+        encoder.set_repeat(gif::Repeat::Infinite)?;
+        for f in frames {
+            let mut frame = gif::Frame::from_rgb_speed(w, h, &f.rgb, 10);
+            frame.delay = (100 / CONTROL_HZ) as u16; // centiseconds: real time
+            encoder.write_frame(&frame)?;
+        }
+    }
+    oflow_core::artifact::write_atomic(path, &bytes)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn eval_expert(args: EvalArgs) -> Result<()> {
+    let tasks = parse_tasks(&args.task)?;
+    let perturbation = args.perturb.parse()?;
+    let mut per_task = serde_json::Map::new();
+    let (mut total, mut total_ok) = (0usize, 0usize);
+    for task in &tasks {
+        let mut ok = 0;
+        let mut steps = 0u64;
+        for k in 0..args.episodes {
+            let mut config = EnvConfig::new(*task, args.seed + k as u64);
+            if let Some(p) = perturbation {
+                config = config.with_perturbation(p);
+            }
+            let mut env = Env::new(config.clone())?;
+            let mut expert = Expert::new(&config);
+            while !env.done() {
+                let action = expert.act(&env);
+                env.step(action)?;
+            }
+            ok += env.success() as usize;
+            steps += env.step_count() as u64;
+        }
+        let (lo, hi) = oflow_core::eval::wilson_interval(ok, args.episodes);
+        let rate = ok as f64 / args.episodes.max(1) as f64;
+        if !args.json {
+            eprintln!(
+                "{:<14} success {:5.1} % [{:.1}, {:.1}] over {} episodes, mean {:.1} steps",
+                task.name(),
+                100.0 * rate,
+                100.0 * lo,
+                100.0 * hi,
+                args.episodes,
+                steps as f64 / args.episodes.max(1) as f64
+            );
+        }
+        per_task.insert(
+            task.name().into(),
+            json!({"success": rate, "ci95": [lo, hi], "episodes": args.episodes, "successes": ok,
+                   "mean_steps": steps as f64 / args.episodes.max(1) as f64}),
+        );
+        total += args.episodes;
+        total_ok += ok;
+    }
+    let (lo, hi) = oflow_core::eval::wilson_interval(total_ok, total);
+    let report = json!({
+        "policy": "scripted-expert",
+        "perturbation": perturbation.map(|p| p.kind.name()),
+        "strength": perturbation.map(|p| p.strength),
+        "tasks": per_task,
+        "success": total_ok as f64 / total.max(1) as f64,
+        "ci95": [lo, hi],
+        "episodes": total,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,77 @@
+//! Dataset write and read throughput (frames/s) on 112×112 RGB frames with a 6-d state and a
+//! 3-d action, in 100-frame episodes. Run with `cargo xtask bench data` (release build).
+
+use std::time::Instant;
+
+use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord, LeRobotDataset};
+
+fn main() {
+    let (episodes, length, size) = (40usize, 100usize, 112u32);
+    // Smooth synthetic images (gradients plus a moving square) compress like rendered frames.
+    let frames: Vec<FrameRecord> = (0..length)
+        .map(|f| {
+            let mut rgb = vec![0u8; (size * size * 3) as usize];
+            for y in 0..size as usize {
+                for x in 0..size as usize {
+                    let i = (y * size as usize + x) * 3;
+                    let inside = (x + f) % 112 < 10 && y > 40 && y < 50;
+                    rgb[i] = if inside { 220 } else { (x + y) as u8 };
+                    rgb[i + 1] = 180;
+                    rgb[i + 2] = (y * 2) as u8;
+                }
+            }
+            FrameRecord {
+                images: vec![rgb],
+                state: vec![f as f32; 6],
+                action: vec![0.5; 3],
+            }
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let spec = DatasetSpec {
+        fps: 10,
+        robot_type: "bench".into(),
+        cameras: vec![CameraSpec {
+            name: "top".into(),
+            height: size,
+            width: size,
+        }],
+        state_names: (0..6).map(|i| format!("s{i}")).collect(),
+        action_names: (0..3).map(|i| format!("a{i}")).collect(),
+    };
+    let start = Instant::now();
+    let mut writer = DatasetWriter::create(&out, spec, false).unwrap();
+    for _ in 0..episodes {
+        writer.add_episode("bench", &frames).unwrap();
+    }
+    writer.finish().unwrap();
+    let write = start.elapsed().as_secs_f64();
+    let total = (episodes * length) as f64;
+
+    let start = Instant::now();
+    let dataset = LeRobotDataset::open(&out).unwrap();
+    let mut decoded = 0usize;
+    for i in 0..dataset.num_episodes() {
+        let episode = dataset.read_episode(i).unwrap();
+        for f in 0..episode.length {
+            decoded += episode
+                .image("observation.images.top", f)
+                .unwrap()
+                .rgb
+                .len();
+        }
+    }
+    let read = start.elapsed().as_secs_f64();
+    assert!(decoded > 0);
+    let start = Instant::now();
+    for i in 0..dataset.num_episodes() {
+        std::hint::black_box(dataset.read_episode_vectors(i).unwrap());
+    }
+    let vectors = start.elapsed().as_secs_f64();
+    println!("| operation | frames/s |");
+    println!("|---|---|");
+    println!("| write (PNG encode + parquet) | {:.0} |", total / write);
+    println!("| read + PNG decode | {:.0} |", total / read);
+    println!("| read state/action only | {:.0} |", total / vectors);
+}

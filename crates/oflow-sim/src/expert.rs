@@ -1,0 +1,312 @@
+//! Scripted experts: one state machine per task over the privileged state, with injected
+//! noise (per-episode speed, Gaussian action noise, short hesitations) so demonstrations are
+//! diverse. Noise is only added while moving freely, never while grasping, releasing or
+//! holding still, so the experts stay reliable.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::env::{Env, EnvConfig, STREAM_EXPERT, stream};
+use crate::scene::{BLOCK_HALF, GRIPPER_RADIUS, Privileged, dist};
+use crate::task::Task;
+use crate::{CONTROL_HZ, MAX_SPEED};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Move to the object (or behind it, for pushing).
+    Approach,
+    /// Push along the goal direction.
+    Push,
+    /// Close on the object.
+    Close,
+    /// Open again after a missed grasp.
+    Reopen,
+    /// Carry the held object to the goal.
+    Carry,
+    /// Open and let go.
+    Release,
+    /// Back off after releasing.
+    Retreat,
+}
+
+/// A scripted expert for one episode.
+pub struct Expert {
+    task: Task,
+    rng: ChaCha8Rng,
+    phase: Phase,
+    speed: f32,
+    noise: f32,
+    pause: u32,
+}
+
+type V = [f32; 2];
+
+fn sub(a: V, b: V) -> V {
+    [a[0] - b[0], a[1] - b[1]]
+}
+fn add(a: V, b: V) -> V {
+    [a[0] + b[0], a[1] + b[1]]
+}
+fn scale(a: V, s: f32) -> V {
+    [a[0] * s, a[1] * s]
+}
+fn norm(a: V) -> f32 {
+    (a[0] * a[0] + a[1] * a[1]).sqrt()
+}
+fn unit(a: V) -> V {
+    let n = norm(a);
+    if n > 1e-9 {
+        scale(a, 1.0 / n)
+    } else {
+        [0.0, 0.0]
+    }
+}
+fn dot(a: V, b: V) -> f32 {
+    a[0] * b[0] + a[1] * b[1]
+}
+
+/// Velocity command toward `to`: covers 70 % of the remaining distance per step, at most
+/// `max` of full speed.
+fn toward(from: V, to: V, max: f32) -> V {
+    let delta = sub(to, from);
+    let wanted = norm(delta) * 0.7 * CONTROL_HZ as f32 / MAX_SPEED;
+    scale(unit(delta), wanted.min(max))
+}
+
+/// Earliest time at which the gripper, moving at `reach` of full speed, can meet an object
+/// following `path(t)`; `None` if not within `horizon` seconds.
+fn intercept(gripper: V, reach: f32, horizon: f32, path: impl Fn(f32) -> V) -> Option<(f32, V)> {
+    let mut t = 0.0;
+    while t <= horizon {
+        let p = path(t);
+        if dist(p, gripper) <= reach * MAX_SPEED * t {
+            return Some((t, p));
+        }
+        t += 0.05;
+    }
+    None
+}
+
+impl Expert {
+    /// The expert for the episode `config` describes (its noise derives from the same seed).
+    pub fn new(config: &EnvConfig) -> Self {
+        let mut rng = stream(config.seed, STREAM_EXPERT);
+        let speed = rng.random_range(0.7..1.0);
+        let noise = rng.random_range(0.05..0.2);
+        Self {
+            task: config.task,
+            rng,
+            phase: Phase::Approach,
+            speed,
+            noise,
+            pause: 0,
+        }
+    }
+
+    /// The next action for the current state of `env`.
+    pub fn act(&mut self, env: &Env) -> [f32; 3] {
+        let s = env.privileged();
+        let (motion, grip, free) = match self.task {
+            Task::Reach => self.reach(&s),
+            Task::Push => self.push(&s),
+            Task::PickPlace => self.pick(&s, None),
+            Task::ConveyorPick => self.pick(&s, s.belt_speed),
+            Task::Handover => self.handover(&s),
+        };
+        let motion = if free { self.perturb(motion) } else { motion };
+        [motion[0].clamp(-1.0, 1.0), motion[1].clamp(-1.0, 1.0), grip]
+    }
+
+    fn gaussian(&mut self) -> f32 {
+        let u1: f32 = self.rng.random_range(f32::EPSILON..1.0);
+        let u2: f32 = self.rng.random();
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    }
+
+    /// Noise while moving freely: action jitter and an occasional short hesitation.
+    fn perturb(&mut self, motion: V) -> V {
+        if self.pause > 0 {
+            self.pause -= 1;
+            return [0.0, 0.0];
+        }
+        if self.rng.random_bool(0.02) {
+            self.pause = self.rng.random_range(1..=3);
+        }
+        let n = [self.gaussian() * self.noise, self.gaussian() * self.noise];
+        add(scale(motion, self.speed), n)
+    }
+
+    fn reach(&mut self, s: &Privileged) -> (V, f32, bool) {
+        let goal = s.goal.unwrap_or(s.gripper_pos);
+        let near = dist(goal, s.gripper_pos) < 0.06;
+        (toward(s.gripper_pos, goal, 1.0), -1.0, !near)
+    }
+
+    fn push(&mut self, s: &Privileged) -> (V, f32, bool) {
+        let (Some(i), Some(goal)) = (s.target_object, s.goal) else {
+            return ([0.0, 0.0], 1.0, false);
+        };
+        let block = s.objects[i].pos;
+        let q = s.gripper_pos;
+        let dir = unit(sub(goal, block));
+        let perp = [-dir[1], dir[0]];
+        let contact = GRIPPER_RADIUS + BLOCK_HALF;
+        let behind = sub(block, scale(dir, contact + 0.03));
+        let rel = sub(q, block);
+        let along = dot(rel, dir);
+        let lateral = dot(rel, perp);
+        if self.phase == Phase::Push && (lateral.abs() > 0.022 || along > -contact * 0.7) {
+            self.phase = Phase::Approach;
+        }
+        if self.phase == Phase::Approach && dist(q, behind) < 0.015 {
+            self.phase = Phase::Push;
+        }
+        match self.phase {
+            Phase::Push => {
+                // Push through the block's center, steering back onto the line behind it.
+                let line = sub(block, scale(dir, contact));
+                let correction = scale(perp, -dot(sub(q, line), perp) * 6.0);
+                let remaining = dist(block, goal);
+                let speed = if remaining < 0.05 { 0.25 } else { 0.5 };
+                (add(scale(dir, speed), correction), 1.0, false)
+            }
+            _ => {
+                // Go around the block rather than through it: first sideways to a lane clear
+                // of it, then back along the lane until level with `behind`, then across.
+                let side = if lateral >= 0.0 { 1.0 } else { -1.0 };
+                let lane = contact + 0.05;
+                let target = if along > -(contact + 0.01) {
+                    if lateral.abs() < lane - 0.01 {
+                        add(block, add(scale(dir, along), scale(perp, side * lane)))
+                    } else {
+                        add(
+                            block,
+                            add(scale(dir, -(contact + 0.03)), scale(perp, side * lane)),
+                        )
+                    }
+                } else {
+                    behind
+                };
+                let near = dist(q, target) < 0.05;
+                (toward(q, target, 1.0), 1.0, !near)
+            }
+        }
+    }
+
+    /// Pick-and-place; with `belt_speed`, intercept the object riding the belt.
+    fn pick(&mut self, s: &Privileged, belt_speed: Option<f32>) -> (V, f32, bool) {
+        let (Some(i), Some(goal)) = (s.target_object, s.goal) else {
+            return ([0.0, 0.0], -1.0, false);
+        };
+        let object = s.objects[i];
+        let q = s.gripper_pos;
+        let holding = s.held == Some(i);
+        let vel = if belt_speed.is_some() && !holding {
+            object.vel
+        } else {
+            [0.0, 0.0]
+        };
+        let step_dt = 1.0 / CONTROL_HZ as f32;
+        match self.phase {
+            Phase::Approach | Phase::Push => {
+                let next = add(object.pos, scale(vel, step_dt));
+                let target = if dist(q, object.pos) < 0.08 {
+                    next
+                } else {
+                    intercept(q, 0.8 * self.speed, 6.0, |t| add(object.pos, scale(vel, t)))
+                        .map(|(_, p)| p)
+                        .unwrap_or(next)
+                };
+                let aligned = dist(q, object.pos) < if belt_speed.is_some() { 0.02 } else { 0.012 };
+                if aligned && s.opening >= 0.99 {
+                    self.phase = Phase::Close;
+                }
+                let near = dist(q, object.pos) < 0.08;
+                (toward(q, target, 1.0), -1.0, !near)
+            }
+            Phase::Close => {
+                if holding {
+                    self.phase = Phase::Carry;
+                } else if s.opening <= 0.0 {
+                    self.phase = Phase::Reopen;
+                }
+                let next = add(object.pos, scale(vel, step_dt));
+                (toward(q, next, 1.0), 1.0, false)
+            }
+            Phase::Reopen => {
+                if s.opening >= 0.99 {
+                    self.phase = Phase::Approach;
+                }
+                let next = add(object.pos, scale(vel, step_dt));
+                (toward(q, next, 1.0), -1.0, false)
+            }
+            Phase::Carry => {
+                if !holding {
+                    self.phase = Phase::Approach;
+                    return ([0.0, 0.0], -1.0, false);
+                }
+                let offset = sub(object.pos, q);
+                let target = sub(goal, offset);
+                if dist(q, target) < 0.015 {
+                    self.phase = Phase::Release;
+                }
+                let near = dist(q, target) < 0.06;
+                (toward(q, target, 1.0), 1.0, !near)
+            }
+            Phase::Release => {
+                if !holding && s.opening >= 0.99 {
+                    self.phase = Phase::Retreat;
+                }
+                ([0.0, 0.0], -1.0, false)
+            }
+            Phase::Retreat => {
+                let away = add(q, scale(unit(sub(q, [0.5, 0.5])), 0.05));
+                (toward(q, away, 0.3), -1.0, false)
+            }
+        }
+    }
+
+    fn handover(&mut self, s: &Privileged) -> (V, f32, bool) {
+        let Some(i) = s.target_object else {
+            return ([0.0, 0.0], -1.0, false);
+        };
+        let ball = s.objects[i];
+        let q = s.gripper_pos;
+        if s.held == Some(i) {
+            return ([0.0, 0.0], 1.0, false);
+        }
+        // Constant-friction slide: p(t) = p + v (1 - e^{-ct}) / c.
+        let c = 0.15f32;
+        let path = |t: f32| add(ball.pos, scale(ball.vel, (1.0 - (-c * t).exp()) / c));
+        let step_dt = 1.0 / CONTROL_HZ as f32;
+        let next = path(step_dt);
+        match self.phase {
+            Phase::Close => {
+                if s.opening <= 0.0 {
+                    self.phase = Phase::Reopen;
+                }
+                (toward(q, next, 1.0), 1.0, false)
+            }
+            Phase::Reopen => {
+                if s.opening >= 0.99 {
+                    self.phase = Phase::Approach;
+                }
+                (toward(q, next, 1.0), -1.0, false)
+            }
+            _ => {
+                let d = dist(q, ball.pos);
+                let target = if d < 0.08 {
+                    next
+                } else {
+                    intercept(q, 0.8 * self.speed, 4.0, path)
+                        .map(|(_, p)| p)
+                        .unwrap_or(next)
+                };
+                if d < 0.02 && s.opening >= 0.99 {
+                    self.phase = Phase::Close;
+                }
+                (toward(q, target, 1.0), -1.0, d >= 0.08)
+            }
+        }
+    }
+}

@@ -1,0 +1,135 @@
+//! Behavioural tests of the simulator: determinism, expert reliability, perturbations.
+
+use oflow_sim::{Env, EnvConfig, Expert, Perturbation, PerturbationKind, Task};
+
+/// An expert episode: success, rendered frames, states and actions.
+type Rollout = (bool, Vec<Vec<u8>>, Vec<[f32; 6]>, Vec<[f32; 3]>);
+
+/// Run the expert to the end of the episode.
+fn rollout(config: &EnvConfig, render: bool) -> Rollout {
+    let mut env = Env::new(config.clone()).unwrap();
+    let mut expert = Expert::new(config);
+    let mut frames = Vec::new();
+    let mut states = Vec::new();
+    let mut actions = Vec::new();
+    while !env.done() {
+        if render {
+            frames.push(env.render().rgb);
+        }
+        states.push(env.state());
+        let action = expert.act(&env);
+        actions.push(action);
+        env.step(action).unwrap();
+    }
+    (env.success(), frames, states, actions)
+}
+
+#[test]
+fn same_seed_gives_bit_identical_episodes() {
+    for task in Task::ALL {
+        let config = EnvConfig::new(task, 11);
+        let a = rollout(&config, true);
+        let b = rollout(&config, true);
+        assert_eq!(a.1, b.1, "{task}: frames differ");
+        assert_eq!(
+            a.2.iter().map(|s| s.map(f32::to_bits)).collect::<Vec<_>>(),
+            b.2.iter().map(|s| s.map(f32::to_bits)).collect::<Vec<_>>(),
+            "{task}: states differ"
+        );
+        assert_eq!(a.3, b.3, "{task}: actions differ");
+        let other = rollout(&EnvConfig::new(task, 12), true);
+        assert_ne!(
+            a.1[0], other.1[0],
+            "{task}: different seeds, same first frame"
+        );
+    }
+}
+
+#[test]
+fn experts_succeed_on_unperturbed_episodes() {
+    // The benchmark measures 200 seeds per task; here 40 keeps the suite fast. The bound allows
+    // two failures in 40 (95 %).
+    for task in Task::ALL {
+        let failures: Vec<u64> = (0..40)
+            .filter(|&seed| !rollout(&EnvConfig::new(task, 1000 + seed), false).0)
+            .map(|seed| 1000 + seed)
+            .collect();
+        assert!(
+            failures.len() <= 2,
+            "{task}: expert failed on seeds {failures:?}"
+        );
+    }
+}
+
+#[test]
+fn perturbations_change_what_they_should_and_keep_tasks_solvable() {
+    for task in Task::ALL {
+        for kind in PerturbationKind::ALL {
+            let mut solved = 0;
+            let seeds = 0..6u64;
+            for seed in seeds.clone() {
+                let base = EnvConfig::new(task, 500 + seed);
+                let perturbed = base.clone().with_perturbation(Perturbation::new(kind, 1.0));
+                let (clean_env, env) = (
+                    Env::new(base).unwrap(),
+                    Env::new(perturbed.clone()).unwrap(),
+                );
+                if kind == PerturbationKind::Language {
+                    assert_ne!(clean_env.instruction(), env.instruction(), "{task}/{kind}");
+                    assert_eq!(
+                        clean_env.render(),
+                        env.render(),
+                        "{task}/{kind}: pixels changed"
+                    );
+                } else {
+                    assert_eq!(clean_env.instruction(), env.instruction(), "{task}/{kind}");
+                    assert_ne!(
+                        clean_env.render(),
+                        env.render(),
+                        "{task}/{kind}: same pixels"
+                    );
+                }
+                solved += rollout(&perturbed, false).0 as usize;
+            }
+            assert!(
+                solved >= 5,
+                "{task}/{kind}: expert solved only {solved} of 6"
+            );
+        }
+    }
+}
+
+#[test]
+fn bad_inputs_are_refused_with_clear_errors() {
+    let err = Env::new(EnvConfig::new(Task::Reach, 0).with_image_size(8))
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("image size 8"), "{err}");
+    let bad = EnvConfig::new(Task::Reach, 0)
+        .with_perturbation(Perturbation::new(PerturbationKind::Noise, f32::NAN));
+    assert!(Env::new(bad).is_err());
+    let mut env = Env::new(EnvConfig::new(Task::Reach, 0)).unwrap();
+    let err = env.step([f32::NAN, 0.0, 0.0]).unwrap_err();
+    assert!(err.to_string().contains("non-finite"), "{err}");
+}
+
+#[test]
+fn conveyor_speed_and_direction_vary_and_the_block_rides_the_belt() {
+    let mut speeds = Vec::new();
+    for seed in 0..20 {
+        let mut env = Env::new(EnvConfig::new(Task::ConveyorPick, seed)).unwrap();
+        let speed = env.privileged().belt_speed.unwrap();
+        speeds.push(speed);
+        let x0 = env.privileged().objects[0].pos[0];
+        for _ in 0..10 {
+            env.step([0.0, 0.0, -1.0]).unwrap();
+        }
+        let dx = env.privileged().objects[0].pos[0] - x0;
+        // One second of travel at belt speed, within entrainment lag.
+        assert!(
+            (dx - speed).abs() < 0.02 + 0.1 * speed.abs(),
+            "seed {seed}: moved {dx}, belt {speed}"
+        );
+    }
+    assert!(speeds.iter().any(|s| *s > 0.0) && speeds.iter().any(|s| *s < 0.0));
+}

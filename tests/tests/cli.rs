@@ -1,0 +1,232 @@
+//! The `oflow` binary end to end: collect a dataset, inspect it, render, evaluate the expert,
+//! and refuse bad input with a one-line error and a non-zero exit.
+
+use std::process::{Command, Output};
+
+use oflow_tests::oflow_bin;
+use serde_json::Value;
+
+fn oflow(args: &[&str]) -> Output {
+    Command::new(oflow_bin())
+        .args(args)
+        .output()
+        .expect("run oflow")
+}
+
+fn ok_json(args: &[&str]) -> Value {
+    let out = oflow(args);
+    assert!(
+        out.status.success(),
+        "oflow {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "oflow {args:?} printed non-JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+fn err_line(args: &[&str]) -> String {
+    let out = oflow(args);
+    assert!(!out.status.success(), "oflow {args:?} should fail");
+    let stderr = String::from_utf8_lossy(&out.stderr).trim().to_string();
+    assert!(
+        !stderr.contains("panicked"),
+        "oflow {args:?} panicked: {stderr}"
+    );
+    assert_eq!(
+        stderr.lines().count(),
+        1,
+        "one-line error expected: {stderr}"
+    );
+    stderr
+}
+
+#[test]
+fn collect_inspect_render_and_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let data_s = data.to_str().unwrap();
+    let summary = ok_json(&[
+        "sim",
+        "collect",
+        "--task",
+        "reach,conveyor-pick",
+        "--episodes",
+        "3",
+        "--seed",
+        "5",
+        "--out",
+        data_s,
+        "--json",
+    ]);
+    assert_eq!(summary["episodes"], 6);
+
+    let sheet = dir.path().join("sheet.png");
+    let report = ok_json(&[
+        "dataset",
+        "inspect",
+        data_s,
+        "--json",
+        "--validate",
+        "--contact-sheet",
+        sheet.to_str().unwrap(),
+    ]);
+    assert_eq!(report["episodes"], 6);
+    assert_eq!(report["frames"], summary["frames"]);
+    assert_eq!(report["codebase_version"], "v2.1");
+    assert!(report["tasks"].as_u64().unwrap() >= 2);
+    assert_eq!(
+        report["features"]["observation.images.top"]["shape"],
+        serde_json::json!([112, 112, 3])
+    );
+    assert_eq!(
+        report["features"]["observation.state"]["shape"],
+        serde_json::json!([6])
+    );
+    assert_eq!(
+        report["stats"]["action"]["min"].as_array().unwrap().len(),
+        3
+    );
+    assert_eq!(report["images_validated"], report["frames"]);
+    assert!(std::fs::read(&sheet).unwrap().starts_with(b"\x89PNG"));
+
+    // Existing output is refused without --overwrite and left intact.
+    let err = err_line(&[
+        "sim",
+        "collect",
+        "--task",
+        "reach",
+        "--episodes",
+        "1",
+        "--out",
+        data_s,
+    ]);
+    assert!(
+        err.contains("already exists") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(
+        ok_json(&["dataset", "inspect", data_s, "--json"])["episodes"],
+        6
+    );
+    ok_json(&[
+        "sim",
+        "collect",
+        "--task",
+        "push",
+        "--episodes",
+        "1",
+        "--out",
+        data_s,
+        "--overwrite",
+        "--json",
+    ]);
+    assert_eq!(
+        ok_json(&["dataset", "inspect", data_s, "--json"])["episodes"],
+        1
+    );
+
+    let gif = dir.path().join("ep.gif");
+    let out = oflow(&[
+        "sim",
+        "render",
+        "--task",
+        "handover",
+        "--seed",
+        "2",
+        "--out",
+        gif.to_str().unwrap(),
+        "--perturbation",
+        "light",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::read(&gif).unwrap().starts_with(b"GIF89a"));
+
+    let eval = ok_json(&[
+        "sim",
+        "eval-expert",
+        "--task",
+        "pick-place",
+        "--episodes",
+        "10",
+        "--perturbation",
+        "camera",
+        "--json",
+    ]);
+    let task = &eval["tasks"]["pick-place"];
+    assert_eq!(task["episodes"], 10);
+    let (lo, hi) = (
+        task["ci95"][0].as_f64().unwrap(),
+        task["ci95"][1].as_f64().unwrap(),
+    );
+    let success = task["success"].as_f64().unwrap();
+    assert!(lo <= success && success <= hi && success >= 0.9, "{eval}");
+
+    let tasks = oflow(&["sim", "tasks"]);
+    let listing = String::from_utf8(tasks.stdout).unwrap();
+    assert_eq!(listing.lines().count(), 5);
+    assert!(listing.lines().next().unwrap().starts_with("reach "));
+}
+
+#[test]
+fn bad_input_gets_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x").to_str().unwrap().to_string();
+    let err = err_line(&[
+        "sim",
+        "collect",
+        "--task",
+        "stack",
+        "--episodes",
+        "1",
+        "--out",
+        &out,
+    ]);
+    assert!(err.contains("unknown task 'stack'"), "{err}");
+    let err = err_line(&[
+        "sim",
+        "render",
+        "--task",
+        "reach",
+        "--out",
+        &out,
+        "--perturbation",
+        "fog",
+    ]);
+    assert!(err.contains("unknown perturbation 'fog'"), "{err}");
+    let err = err_line(&["dataset", "inspect", dir.path().to_str().unwrap()]);
+    assert!(err.contains("meta/info.json"), "{err}");
+
+    let fixtures =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/lerobot/corrupt");
+    let err = err_line(&[
+        "dataset",
+        "inspect",
+        fixtures.join("truncated-v2.1").to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("episode_000001.parquet") && err.contains("episode 1"),
+        "{err}"
+    );
+    let err = err_line(&[
+        "dataset",
+        "inspect",
+        "--validate",
+        fixtures.join("bad-png-v2.1").to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("observation.images.top") && err.contains("frame 2"),
+        "{err}"
+    );
+    assert!(
+        !std::path::Path::new(&out).exists(),
+        "failed commands leave no output"
+    );
+}

@@ -1,0 +1,79 @@
+//! Project automation: `cargo xtask <task>`. One module per task; each shells out to cargo and
+//! the `oflow` binary, so what it runs is exactly what a person could type.
+
+mod bench;
+mod demo;
+mod test;
+
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+
+fn main() {
+    if let Err(err) = run() {
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let (task, rest) = args
+        .split_first()
+        .map(|(t, r)| (t.as_str(), r))
+        .unwrap_or(("help", &[]));
+    match task {
+        "test" => test::run(rest),
+        "bench" => bench::run(rest),
+        "demo" => demo::run(rest),
+        "help" | "--help" | "-h" => {
+            eprintln!(
+                "cargo xtask <task>\n\n\
+                 tasks:\n  \
+                 test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
+                 bench <sim|data|all>   release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task"
+            );
+            Ok(())
+        }
+        other => {
+            bail!("unknown task '{other}': expected test, bench or demo (see `cargo xtask help`)")
+        }
+    }
+}
+
+/// The workspace root (xtask lives one level below it).
+fn root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("xtask is inside the workspace")
+        .to_path_buf()
+}
+
+/// Run a command from the workspace root, failing with its command line if it fails.
+fn run_cmd(cmd: &mut Command) -> Result<()> {
+    let line = format!("{cmd:?}");
+    let status = cmd
+        .current_dir(root())
+        .status()
+        .with_context(|| format!("cannot start {line}"))?;
+    if !status.success() {
+        bail!("{line} failed ({status})");
+    }
+    Ok(())
+}
+
+fn cargo() -> Command {
+    Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+}
+
+/// Time a named phase and print how long it took.
+fn phase(name: &str, f: impl FnOnce() -> Result<()>) -> Result<f64> {
+    eprintln!("==> {name}");
+    let start = Instant::now();
+    f().with_context(|| format!("phase '{name}'"))?;
+    let secs = start.elapsed().as_secs_f64();
+    eprintln!("==> {name}: {secs:.1} s");
+    Ok(secs)
+}

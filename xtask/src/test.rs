@@ -1,0 +1,86 @@
+//! `cargo xtask test [--wgpu]`: the project's test command (CI runs exactly this).
+//!
+//! Phases: `cargo fmt --check`, clippy with `-D warnings` on every target, `cargo doc
+//! --no-deps` with warnings denied, then every workspace test (unit, integration, doctests
+//! and the end-to-end package `oflow-tests`, which drives the `oflow` binary). Dependencies are
+//! optimized in test builds (see the workspace `Cargo.toml`), so the end-to-end tests run on an
+//! optimized build. `--wgpu` adds the feature-gated GPU-path test on a CPU wgpu adapter.
+
+use anyhow::{Result, bail};
+
+use crate::{cargo, phase, run_cmd};
+
+pub fn run(args: &[String]) -> Result<()> {
+    let mut wgpu = false;
+    for a in args {
+        match a.as_str() {
+            "--wgpu" => wgpu = true,
+            other => bail!("unknown option '{other}' for `cargo xtask test` (expected --wgpu)"),
+        }
+    }
+    let mut timings = Vec::new();
+    timings.push((
+        "fmt",
+        phase("fmt", || run_cmd(cargo().args(["fmt", "--all", "--check"])))?,
+    ));
+    timings.push((
+        "clippy",
+        phase("clippy", || {
+            run_cmd(cargo().args([
+                "clippy",
+                "--workspace",
+                "--all-targets",
+                "--",
+                "-D",
+                "warnings",
+            ]))
+        })?,
+    ));
+    timings.push((
+        "doc",
+        phase("doc", || {
+            run_cmd(
+                cargo()
+                    .args(["doc", "--workspace", "--no-deps"])
+                    .env("RUSTDOCFLAGS", "-D warnings"),
+            )
+        })?,
+    ));
+    timings.push((
+        "test",
+        phase("test", || {
+            // The end-to-end tests drive the `oflow` binary of the same profile.
+            run_cmd(cargo().args(["build", "-p", "oflow-cli"]))?;
+            run_cmd(cargo().args(["test", "--workspace"]))
+        })?,
+    ));
+    if wgpu {
+        // lavapipe needs a runtime dir; the first use compiles shaders (~12 s).
+        timings.push((
+            "wgpu",
+            phase("wgpu", || {
+                let mut cmd = cargo();
+                cmd.args([
+                    "test",
+                    "-p",
+                    "oflow-core",
+                    "--features",
+                    "wgpu",
+                    "--",
+                    "wgpu",
+                ]);
+                if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+                    let dir = std::env::temp_dir().join("oflow-xdg");
+                    std::fs::create_dir_all(&dir)?;
+                    cmd.env("XDG_RUNTIME_DIR", dir);
+                }
+                run_cmd(&mut cmd)
+            })?,
+        ));
+    }
+    eprintln!("phase timings:");
+    for (name, secs) in &timings {
+        eprintln!("  {name:<8} {secs:7.1} s");
+    }
+    Ok(())
+}

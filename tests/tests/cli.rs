@@ -230,3 +230,16 @@ fn bad_input_gets_one_line_errors() {
         "failed commands leave no output"
     );
 }
+
+#[test]
+fn device_check_runs_on_cpu_and_names_missing_backends() {
+    let report = ok_json(&[
+        "device", "check", "--device", "flex", "--size", "64", "--json",
+    ]);
+    assert_eq!(report["device"], "flex");
+    assert!(report["gflops"].as_f64().unwrap() > 0.0);
+    let err = err_line(&["device", "check", "--device", "cuda:0"]);
+    assert!(err.contains("--features cuda"), "{err}");
+    let err = err_line(&["device", "check", "--device", "tpu"]);
+    assert!(err.contains("unknown device 'tpu'"), "{err}");
+}

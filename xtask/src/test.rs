@@ -8,7 +8,46 @@
 
 use anyhow::{Result, bail};
 
-use crate::{cargo, phase, run_cmd};
+use std::ffi::OsStr;
+use std::process::Command;
+
+use crate::{cargo, phase, root, run_cmd};
+
+/// A dataset written by the `oflow` binary must read in the Python stack (pyarrow + Pillow)
+/// with the column types LeRobot writes.
+fn python_interop(python: &OsStr) -> Result<()> {
+    let target = std::env::var_os("CARGO_TARGET_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join("target"));
+    let oflow = target.join("debug/oflow");
+    let dir = std::env::temp_dir().join(format!("oflow-interop-{}", std::process::id()));
+    let data = dir.join("data");
+    let result = (|| {
+        run_cmd(
+            Command::new(&oflow)
+                .args([
+                    "sim",
+                    "collect",
+                    "--task",
+                    "all",
+                    "--episodes",
+                    "2",
+                    "--seed",
+                    "7",
+                    "--out",
+                ])
+                .arg(&data),
+        )?;
+        run_cmd(
+            Command::new(python)
+                .arg("tests/python/check_lerobot_dataset.py")
+                .arg(&data)
+                .arg("tests/fixtures/lerobot/v2.1"),
+        )
+    })();
+    let _ = std::fs::remove_dir_all(&dir);
+    result
+}
 
 pub fn run(args: &[String]) -> Result<()> {
     let mut wgpu = false;
@@ -54,6 +93,16 @@ pub fn run(args: &[String]) -> Result<()> {
             run_cmd(cargo().args(["test", "--workspace"]))
         })?,
     ));
+    match std::env::var_os("OFLOW_PYTHON") {
+        Some(python) => timings.push((
+            "python",
+            phase("python interop", || python_interop(&python))?,
+        )),
+        None => eprintln!(
+            "==> python interop: skipped (set OFLOW_PYTHON to an interpreter with \
+             tests/python/requirements.txt installed; .ci/run does)"
+        ),
+    }
     if wgpu {
         // lavapipe needs a runtime dir; the first use compiles shaders (~12 s).
         timings.push((

@@ -6,6 +6,7 @@
 //! stdout.
 
 mod dataset_cmd;
+mod device_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -29,6 +30,15 @@ enum Command {
     /// LeRobot-format datasets.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Compute backends.
+    #[command(subcommand)]
+    Device(DeviceCommand),
+}
+
+#[derive(Subcommand)]
+enum DeviceCommand {
+    /// Check that a backend is compiled in and computes correctly; report matmul GFLOP/s.
+    Check(device_cmd::CheckArgs),
 }
 
 fn main() {
@@ -36,6 +46,7 @@ fn main() {
     let result = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
+        Command::Device(DeviceCommand::Check(args)) => device_cmd::check(args),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

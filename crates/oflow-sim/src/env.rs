@@ -237,7 +237,8 @@ impl Env {
             belt_travel: self.physics.belt_travel,
             noise_seed: {
                 use rand::RngCore;
-                stream(self.config.seed ^ u64::from(self.step), STREAM_SENSOR).next_u64()
+                // One stream per (seed, step): distinct for every pair.
+                stream(self.config.seed, STREAM_SENSOR + 16 * u64::from(self.step)).next_u64()
             },
         };
         render(&frame, self.config.image_size)

@@ -243,3 +243,62 @@ fn device_check_runs_on_cpu_and_names_missing_backends() {
     let err = err_line(&["device", "check", "--device", "tpu"]);
     assert!(err.contains("unknown device 'tpu'"), "{err}");
 }
+
+#[test]
+fn encoder_features_match_transformers_end_to_end() {
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/dinov2");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("features.safetensors");
+    let run = oflow(&[
+        "encoder",
+        "features",
+        "--weights",
+        fixtures.join("registers-tiny").to_str().unwrap(),
+        "--pixels",
+        fixtures.join("inputs.safetensors").to_str().unwrap(),
+        "--pixels-key",
+        "pixel_values_84x70",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let got = std::fs::read(&out).unwrap();
+    let got = safetensors::SafeTensors::deserialize(&got).unwrap();
+    let want = std::fs::read(fixtures.join("registers-tiny/io.safetensors")).unwrap();
+    let want = safetensors::SafeTensors::deserialize(&want).unwrap();
+    let floats = |v: safetensors::tensor::TensorView<'_>| -> (Vec<usize>, Vec<f32>) {
+        let data = v
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        (v.shape().to_vec(), data)
+    };
+    let (shape, hidden) = floats(got.tensor("last_hidden_state").unwrap());
+    let (want_shape, reference) = floats(want.tensor("last_hidden_state_84x70").unwrap());
+    assert_eq!(shape, want_shape);
+    let err = hidden
+        .iter()
+        .zip(&reference)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(err <= 1e-4, "max abs error {err}");
+    let (patch_shape, _) = floats(got.tensor("patch_tokens").unwrap());
+    assert_eq!(patch_shape, vec![2, 30, 32]);
+
+    let err = err_line(&[
+        "encoder",
+        "features",
+        "--weights",
+        dir.path().to_str().unwrap(),
+        "--pixels",
+        "x",
+        "--out",
+        "y",
+    ]);
+    assert!(err.contains("config.json"), "{err}");
+}

@@ -1,4 +1,4 @@
-//! `cargo xtask bench <sim|data|all>`: release-build benchmarks. Each is a `harness = false`
+//! `cargo xtask bench <sim|data|encoder|all>`: release-build benchmarks. Each is a `harness = false`
 //! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
 //! machine it ran on.
 
@@ -11,8 +11,13 @@ pub fn run(args: &[String]) -> Result<()> {
     let targets: &[(&str, &str)] = match which {
         "sim" => &[("oflow-sim", "sim")],
         "data" => &[("oflow-data", "data")],
-        "all" => &[("oflow-sim", "sim"), ("oflow-data", "data")],
-        other => bail!("unknown benchmark '{other}': expected sim, data or all"),
+        "encoder" => &[("oflow-encoder", "encoder")],
+        "all" => &[
+            ("oflow-sim", "sim"),
+            ("oflow-data", "data"),
+            ("oflow-encoder", "encoder"),
+        ],
+        other => bail!("unknown benchmark '{other}': expected sim, data, encoder or all"),
     };
     for (package, bench) in targets {
         phase(&format!("bench {bench}"), || {

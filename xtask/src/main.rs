@@ -32,7 +32,7 @@ fn run() -> Result<()> {
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
-                 bench <sim|data|all>   release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 bench <sim|data|encoder|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
                  demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task"
             );
             Ok(())

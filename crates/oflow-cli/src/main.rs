@@ -7,6 +7,7 @@
 
 mod dataset_cmd;
 mod device_cmd;
+mod encoder_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -30,6 +31,9 @@ enum Command {
     /// LeRobot-format datasets.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Image encoders (DINOv2).
+    #[command(subcommand)]
+    Encoder(encoder_cmd::EncoderCommand),
     /// Compute backends.
     #[command(subcommand)]
     Device(DeviceCommand),
@@ -47,6 +51,7 @@ fn main() {
         Command::Sim(cmd) => sim_cmd::run(cmd),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Device(DeviceCommand::Check(args)) => device_cmd::check(args),
+        Command::Encoder(cmd) => encoder_cmd::run(cmd),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

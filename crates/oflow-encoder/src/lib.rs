@@ -2,8 +2,12 @@
 //! `Dinov2WithRegistersModel` and `Dinov2Model`, loading their checkpoints from local files,
 //! plus the `BitImageProcessor` preprocessing those checkpoints expect.
 //!
+//! Also: the training-free fallback encoder ([`PixelPatchEncoder`], for the embedded demo when
+//! no DINOv2 weights exist), encoder selection from a TOML `[encoder]` table ([`EncoderSpec`])
+//! and the identity recorded with latents ([`EncoderIdentity`]).
+//!
 //! What it does not do: download weights, cache latents, or know about datasets (the latent
-//! cache lives with the training code).
+//! cache lives with the data side).
 //!
 //! # Example
 //!
@@ -26,14 +30,18 @@
 //! ```
 
 mod dinov2;
+mod encoder;
 pub mod interpolate;
 mod load;
+mod pixel_patch;
 pub mod preprocess;
 
 use std::path::PathBuf;
 
 pub use dinov2::{Dinov2, Dinov2Config};
+pub use encoder::{EncoderIdentity, EncoderSpec, ImageEncoder};
 pub use load::{load_hf_dir, load_weights, read_config};
+pub use pixel_patch::{PixelPatchConfig, PixelPatchEncoder};
 pub use preprocess::{PreprocessConfig, RgbRef};
 
 /// Encoder errors; each names the file or value at fault.

@@ -284,6 +284,17 @@ fn push_floats(array: &dyn Array, out: &mut Vec<f32>) -> bool {
     }
 }
 
+/// The rows of a variable-length list column (`list` or `large_list`), if it is one.
+fn list_rows(array: &ArrayRef) -> Option<Vec<ArrayRef>> {
+    if let Some(list) = array.as_list_opt::<i32>() {
+        Some((0..list.len()).map(|i| list.value(i)).collect())
+    } else {
+        array
+            .as_list_opt::<i64>()
+            .map(|list| (0..list.len()).map(|i| list.value(i)).collect())
+    }
+}
+
 /// Decode a float vector column (fixed-size list, list, large list, or a bare float column
 /// for 1-element features) and check every row has `dim` values.
 fn vector_values(arrays: &[ArrayRef], dim: usize, loc: &Location) -> Result<Vec<f32>, DataError> {
@@ -304,23 +315,8 @@ fn vector_values(arrays: &[ArrayRef], dim: usize, loc: &Location) -> Result<Vec<
                     return Err(bad(type_name(array.data_type())));
                 }
             }
-        } else if let Some(list) = array.as_list_opt::<i32>() {
-            for i in 0..list.len() {
-                let value = list.value(i);
-                if value.len() != dim {
-                    return Err(bad(format!(
-                        "a list of {} values at row {}",
-                        value.len(),
-                        row + i
-                    )));
-                }
-                if !push_floats(value.as_ref(), &mut data) {
-                    return Err(bad(type_name(array.data_type())));
-                }
-            }
-        } else if let Some(list) = array.as_list_opt::<i64>() {
-            for i in 0..list.len() {
-                let value = list.value(i);
+        } else if let Some(rows) = list_rows(array) {
+            for (i, value) in rows.into_iter().enumerate() {
                 if value.len() != dim {
                     return Err(bad(format!(
                         "a list of {} values at row {}",

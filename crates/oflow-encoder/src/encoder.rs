@@ -86,12 +86,8 @@ pub struct EncoderIdentity {
 impl EncoderIdentity {
     /// One hash over every field, for comparisons and file names.
     pub fn digest(&self) -> String {
-        use sha2::{Digest, Sha256};
         let text = serde_json::to_string(self).expect("identity serializes");
-        Sha256::digest(text.as_bytes())
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect()
+        oflow_core::artifact::sha256_bytes(text.as_bytes())
     }
 }
 
@@ -122,17 +118,11 @@ impl ImageEncoder {
             } => {
                 let (config, model) = load_hf_dir(weights, device)?;
                 let file = weights.join("model.safetensors");
-                let bytes = std::fs::read(&file).map_err(|e| EncoderError::Io {
-                    path: file.clone(),
-                    message: e.to_string(),
-                })?;
-                let sha = {
-                    use sha2::{Digest, Sha256};
-                    Sha256::digest(&bytes)
-                        .iter()
-                        .map(|b| format!("{b:02x}"))
-                        .collect::<String>()
-                };
+                let sha =
+                    oflow_core::artifact::sha256_file(&file).map_err(|e| EncoderError::Io {
+                        path: file.clone(),
+                        message: e.to_string(),
+                    })?;
                 let identity = EncoderIdentity {
                     kind: "dinov2".into(),
                     label: format!(

@@ -147,3 +147,37 @@ fn corrupt_fixtures_fail_naming_file_episode_and_column() {
         .to_string();
     assert!(err.contains("meta/info.json"), "{err}");
 }
+
+#[test]
+fn declared_shapes_that_disagree_with_the_data_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("v2.1");
+    // Copy the Python-written fixture, then declare a 7-d state in info.json.
+    let src = fixtures().join("v2.1");
+    for entry in [
+        "meta/info.json",
+        "meta/tasks.jsonl",
+        "meta/episodes.jsonl",
+        "data/chunk-000/episode_000000.parquet",
+    ] {
+        let to = root.join(entry);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(src.join(entry), &to).unwrap();
+    }
+    let info_path = root.join("meta/info.json");
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"]["observation.state"]["shape"] = serde_json::json!([7]);
+    std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
+    // Only episode 0's file was copied: total counts still come from the metadata.
+    let dataset = LeRobotDataset::open(&root).unwrap();
+    let err = dataset.read_episode(0).unwrap_err().to_string();
+    assert!(
+        err.contains("episode_000000.parquet")
+            && err.contains("'observation.state'")
+            && err.contains("7 values"),
+        "{err}"
+    );
+    let err = dataset.read_episode(1).unwrap_err().to_string();
+    assert!(err.contains("episode_000001.parquet"), "{err}");
+}

@@ -8,7 +8,7 @@ use std::process::Command;
 
 use anyhow::{Result, bail};
 
-use crate::{cargo, phase, root, run_cmd};
+use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 const TASKS: [&str; 5] = ["reach", "push", "pick-place", "conveyor-pick", "handover"];
 const PERTURBATIONS: [&str; 7] = [
@@ -48,10 +48,7 @@ pub fn run(args: &[String]) -> Result<()> {
     phase("build oflow (release)", || {
         run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
     })?;
-    let target = std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join("target"));
-    let oflow = target.join("release/oflow");
+    let oflow = oflow_bin("release");
     let data = run_dir.join("data");
     let n = episodes.to_string();
     phase("collect demonstrations", || {

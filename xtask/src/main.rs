@@ -51,6 +51,16 @@ fn root() -> std::path::PathBuf {
         .to_path_buf()
 }
 
+/// The `oflow` binary of a build profile (`debug` or `release`) in the target folder cargo
+/// uses (`CARGO_TARGET_DIR` when set).
+fn oflow_bin(profile: &str) -> std::path::PathBuf {
+    std::env::var_os("CARGO_TARGET_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join("target"))
+        .join(profile)
+        .join("oflow")
+}
+
 /// Run a command from the workspace root, failing with its command line if it fails.
 fn run_cmd(cmd: &mut Command) -> Result<()> {
     let line = format!("{cmd:?}");

@@ -11,15 +11,12 @@ use anyhow::{Result, bail};
 use std::ffi::OsStr;
 use std::process::Command;
 
-use crate::{cargo, phase, root, run_cmd};
+use crate::{cargo, oflow_bin, phase, run_cmd};
 
 /// A dataset written by the `oflow` binary must read in the Python stack (pyarrow + Pillow)
 /// with the column types LeRobot writes.
 fn python_interop(python: &OsStr) -> Result<()> {
-    let target = std::env::var_os("CARGO_TARGET_DIR")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| root().join("target"));
-    let oflow = target.join("debug/oflow");
+    let oflow = oflow_bin("debug");
     let dir = std::env::temp_dir().join(format!("oflow-interop-{}", std::process::id()));
     let data = dir.join("data");
     let result = (|| {

@@ -185,6 +185,7 @@ fn collect(args: CollectArgs) -> Result<()> {
         .with_context(|| format!("creating dataset {}", args.out.display()))?;
     let bar = crate::progress((tasks.len() * args.episodes) as u64, "collect");
     let mut provenance = Vec::new();
+    let mut frames_written = 0usize;
     let mut skipped = Vec::new();
     for task in &tasks {
         let mut seed = args.seed;
@@ -199,6 +200,7 @@ fn collect(args: CollectArgs) -> Result<()> {
             let (success, instruction, frames) = record_episode(&config)?;
             if success {
                 writer.add_episode(&instruction, &frames)?;
+                frames_written += frames.len();
                 provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": seed, "length": frames.len()}));
                 recorded += 1;
                 bar.inc(1);
@@ -226,9 +228,7 @@ fn collect(args: CollectArgs) -> Result<()> {
     )?;
     let episodes = writer.episodes();
     let out = writer.finish()?;
-    let frames: u64 = meta["episodes"].as_array().map_or(0, |e| {
-        e.iter().map(|e| e["length"].as_u64().unwrap_or(0)).sum()
-    });
+    let frames = frames_written;
     if args.json {
         println!(
             "{}",

@@ -302,3 +302,138 @@ fn encoder_features_match_transformers_end_to_end() {
     ]);
     assert!(err.contains("config.json"), "{err}");
 }
+
+#[test]
+fn encode_dataset_with_both_encoders_and_inspect_the_caches() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let data = data.to_str().unwrap();
+    ok_json(&[
+        "sim",
+        "collect",
+        "--task",
+        "conveyor-pick",
+        "--episodes",
+        "1",
+        "--out",
+        data,
+        "--json",
+    ]);
+    for (config, dim, kind) in [
+        ("pixel-patch.toml", 64, "pixel-patch"),
+        ("dinov2-tiny-fixture.toml", 32, "dinov2"),
+    ] {
+        let encoder = root.join("configs/encoders").join(config);
+        let cache = dir.path().join(format!("cache-{kind}"));
+        let args = [
+            "encode-dataset",
+            "--dataset",
+            data,
+            "--encoder",
+            encoder.to_str().unwrap(),
+            "--out",
+            cache.to_str().unwrap(),
+        ];
+        let run = oflow(&args);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let manifest = ok_json(&["cache", "inspect", cache.to_str().unwrap(), "--json"]);
+        assert_eq!(manifest["grid"], serde_json::json!([8, 8]), "{config}");
+        assert_eq!(manifest["dim"], dim);
+        assert_eq!(manifest["encoder"]["kind"], kind);
+        assert_eq!(manifest["dtype"], "f16");
+        assert!(manifest.get("channel_mean").is_none());
+        // An existing cache is never replaced silently.
+        let err = err_line(&args);
+        assert!(
+            err.contains("already exists") && err.contains("--overwrite"),
+            "{err}"
+        );
+    }
+    let err = err_line(&[
+        "encode-dataset",
+        "--dataset",
+        data,
+        "--encoder",
+        root.join("configs/encoders/dinov2-base.toml")
+            .to_str()
+            .unwrap(),
+        "--out",
+        dir.path().join("c").to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("dinov2-with-registers-base") && err.contains("does not exist"),
+        "{err}"
+    );
+}
+
+#[test]
+fn encoder_pca_maps_are_deterministic_figures() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("frame.png");
+    let run = oflow(&[
+        "sim",
+        "render",
+        "--task",
+        "pick-place",
+        "--frames",
+        "1",
+        "--out",
+        frame.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let mut figures = Vec::new();
+    for name in ["a.png", "b.png"] {
+        let out = dir.path().join(name);
+        let run = oflow(&[
+            "encoder",
+            "pca",
+            "--encoder",
+            root.join("configs/encoders/dinov2-tiny-fixture.toml")
+                .to_str()
+                .unwrap(),
+            "--image",
+            frame.to_str().unwrap(),
+            frame.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(run.status.success(), "{stderr}");
+        assert!(stderr.contains("explained variance"), "{stderr}");
+        figures.push(std::fs::read(&out).unwrap());
+    }
+    assert_eq!(
+        figures[0], figures[1],
+        "same inputs must give the same figure"
+    );
+    let image = oflow_data::decode_png(&figures[0]).unwrap();
+    // Two rows of [112 px view | 8x8 map upscaled to 112 px] with 4 px gaps.
+    assert_eq!(
+        (image.width, image.height),
+        (4 + 112 + 4 + 112 + 4, 4 + 112 + 4 + 112 + 4)
+    );
+    let err = err_line(&[
+        "encoder",
+        "pca",
+        "--weights",
+        "/no/such/dir",
+        "--image",
+        "x.png",
+        "--out",
+        "y.png",
+    ]);
+    assert!(
+        err.contains("/no/such/dir") && err.contains("does not exist"),
+        "{err}"
+    );
+}

@@ -1,17 +1,39 @@
-//! `oflow encoder ...`: run an image encoder on files.
+//! `oflow encoder ...`: run an image encoder on files: raw features, or PCA maps of them.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Subcommand};
-use oflow_encoder::{PreprocessConfig, RgbRef, load_hf_dir};
+use oflow_encoder::{EncoderSpec, ImageEncoder, PreprocessConfig, RgbRef, load_hf_dir};
+use oflow_viz::{Image, Pca, RgbRange, panel_grid};
 use safetensors::SafeTensors;
 
 #[derive(Subcommand)]
 pub enum EncoderCommand {
     /// DINOv2 features of images or of preprocessed pixel values.
     Features(FeaturesArgs),
+    /// PCA maps of patch features (3 components as RGB), fitted jointly over all images.
+    Pca(PcaArgs),
+}
+
+#[derive(Args)]
+pub struct PcaArgs {
+    /// Hugging Face DINOv2 folder (default preprocessing: shortest edge 256, crop 224).
+    #[arg(long, conflicts_with = "encoder", required_unless_present = "encoder")]
+    weights: Option<PathBuf>,
+    /// Or a TOML file with an `[encoder]` table (any encoder, any preprocessing).
+    #[arg(long)]
+    encoder: Option<PathBuf>,
+    /// PNG images.
+    #[arg(long, num_args = 1.., required = true)]
+    image: Vec<PathBuf>,
+    /// Output PNG: one row per image, the model's view next to its PCA map.
+    #[arg(long)]
+    out: PathBuf,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
 }
 
 #[derive(Args)]
@@ -77,7 +99,82 @@ fn to_bytes(t: Tensor<3>) -> Result<(Vec<usize>, Vec<u8>)> {
 }
 
 pub fn run(cmd: EncoderCommand) -> Result<()> {
-    let EncoderCommand::Features(args) = cmd;
+    match cmd {
+        EncoderCommand::Features(args) => features(args),
+        EncoderCommand::Pca(args) => pca(args),
+    }
+}
+
+fn read_png(path: &PathBuf) -> Result<oflow_data::RgbImage> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    oflow_data::decode_png(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+}
+
+fn pca(args: PcaArgs) -> Result<()> {
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let spec = match (&args.weights, &args.encoder) {
+        (Some(weights), None) => EncoderSpec::Dinov2 {
+            weights: weights.clone(),
+            preprocess: PreprocessConfig::default(),
+        },
+        (None, Some(file)) => EncoderSpec::from_file(file)?,
+        _ => bail!("give exactly one of --weights DIR or --encoder FILE.toml"),
+    };
+    let encoder = ImageEncoder::from_spec(&spec, &device)?;
+    let patch = encoder.patch_size();
+    // Images may differ in size, so each is encoded alone; the PCA is fitted over all of them.
+    let mut views = Vec::new();
+    let mut features = Vec::new();
+    for path in &args.image {
+        let img = read_png(path)?;
+        let rgb = RgbRef {
+            width: img.width,
+            height: img.height,
+            data: &img.rgb,
+        };
+        let (w, h, view) = encoder
+            .view(rgb)
+            .with_context(|| path.display().to_string())?;
+        let tokens: Vec<f32> = encoder
+            .encode(&[rgb], &device)
+            .with_context(|| path.display().to_string())?
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        views.push((w as usize, h as usize, view, features.len()));
+        features.extend(tokens);
+    }
+    let dim = encoder.dim();
+    let pca = Pca::fit(&features, dim, 3)?;
+    let projected = pca.project(&features)?;
+    let colors = RgbRange::fit(&projected).colors(&projected);
+    let mut rows = Vec::new();
+    for (w, h, view, offset) in views {
+        let (gh, gw) = (h / patch, w / patch);
+        let first = offset / dim;
+        let map = Image::from_patch_colors(gh, gw, &colors[first..first + gh * gw])?;
+        rows.push(vec![
+            Image::from_rgb(w, h, view)?,
+            map.resize_nearest(gw * patch, gh * patch),
+        ]);
+    }
+    let figure = panel_grid(&rows, 4, [255, 255, 255]);
+    oflow_core::artifact::write_atomic(&args.out, &figure.to_png()?)?;
+    let ratio = pca.explained_variance_ratio();
+    eprintln!(
+        "{}: PCA of {} patch features ({}), explained variance {:.1} % / {:.1} % / {:.1} % -> {}",
+        encoder.identity().label,
+        features.len() / dim,
+        args.image.len(),
+        100.0 * ratio[0],
+        100.0 * ratio[1],
+        100.0 * ratio[2],
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn features(args: FeaturesArgs) -> Result<()> {
     let device = oflow_core::device::parse_device(&args.device)?;
     let (config, model) = load_hf_dir(&args.weights, &device)?;
     let pixels = match (&args.pixels, args.image.is_empty()) {
@@ -87,10 +184,7 @@ pub fn run(cmd: EncoderCommand) -> Result<()> {
             let mut data = Vec::new();
             let mut size = (0, 0);
             for path in &args.image {
-                let bytes =
-                    std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-                let img = oflow_data::decode_png(&bytes)
-                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                let img = read_png(path)?;
                 let (w, h, values) = pre
                     .pixel_values(RgbRef {
                         width: img.width,

@@ -8,6 +8,7 @@
 mod dataset_cmd;
 mod device_cmd;
 mod encoder_cmd;
+mod latents_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -34,6 +35,11 @@ enum Command {
     /// Image encoders (DINOv2).
     #[command(subcommand)]
     Encoder(encoder_cmd::EncoderCommand),
+    /// Encode every frame of a dataset into a latent cache (what stage I and II train on).
+    EncodeDataset(latents_cmd::EncodeDatasetArgs),
+    /// Latent caches made by `encode-dataset`.
+    #[command(subcommand)]
+    Cache(latents_cmd::CacheCommand),
     /// Compute backends.
     #[command(subcommand)]
     Device(DeviceCommand),
@@ -52,6 +58,8 @@ fn main() {
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Device(DeviceCommand::Check(args)) => device_cmd::check(args),
         Command::Encoder(cmd) => encoder_cmd::run(cmd),
+        Command::EncodeDataset(args) => latents_cmd::encode(args),
+        Command::Cache(cmd) => latents_cmd::run(cmd),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

@@ -52,6 +52,7 @@
 //! ```
 
 mod error;
+mod identity;
 mod image;
 mod info;
 mod reader;
@@ -60,6 +61,7 @@ mod windows;
 mod writer;
 
 pub use error::DataError;
+pub use identity::DatasetIdentity;
 pub use image::{RgbImage, decode_png, encode_png};
 pub use info::{FeatureInfo, InfoJson};
 pub use reader::{Episode, EpisodeMeta, LeRobotDataset, VectorColumn, Version};

@@ -58,13 +58,25 @@ impl EncoderSpec {
         Ok(file.encoder)
     }
 
-    /// Read an encoder TOML file.
+    /// Read an encoder TOML file. A relative `weights` path is taken relative to the file's
+    /// folder, as cargo does with paths in manifests, so configs work from any directory.
     pub fn from_file(path: &Path) -> Result<Self, EncoderError> {
         let text = std::fs::read_to_string(path).map_err(|e| EncoderError::Io {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-        Self::from_toml(&text, path)
+        let mut spec = Self::from_toml(&text, path)?;
+        spec.resolve_paths(path.parent().unwrap_or(Path::new("")));
+        Ok(spec)
+    }
+
+    /// Make a relative `weights` path relative to `base` (the folder of the file that named it).
+    pub fn resolve_paths(&mut self, base: &Path) {
+        if let Self::Dinov2 { weights, .. } = self
+            && weights.is_relative()
+        {
+            *weights = base.join(&*weights);
+        }
     }
 }
 
@@ -163,11 +175,29 @@ impl ImageEncoder {
         }
     }
 
+    /// Side of one patch in input pixels.
+    pub fn patch_size(&self) -> usize {
+        match self {
+            Self::Dinov2 { config, .. } => config.patch_size,
+            Self::PixelPatch(e, _) => e.config().patch,
+        }
+    }
+
     /// Feature width of the patch tokens.
     pub fn dim(&self) -> usize {
         match self {
             Self::Dinov2 { config, .. } => config.hidden_size,
             Self::PixelPatch(e, _) => e.config().dim,
+        }
+    }
+
+    /// The 8-bit image the model sees after resize and crop (for figures next to features).
+    pub fn view(&self, image: RgbRef<'_>) -> Result<(u32, u32, Vec<u8>), EncoderError> {
+        match self {
+            Self::Dinov2 { preprocess, .. } => preprocess
+                .resize_and_crop(image)
+                .map_err(|e| EncoderError::Config(e.to_string())),
+            Self::PixelPatch(..) => Ok((image.width, image.height, image.data.to_vec())),
         }
     }
 

@@ -7,7 +7,7 @@
 //! and the identity recorded with latents ([`EncoderIdentity`]).
 //!
 //! What it does not do: download weights, cache latents, or know about datasets (the latent
-//! cache lives with the data side).
+//! cache is `oflow-latents`).
 //!
 //! # Example
 //!

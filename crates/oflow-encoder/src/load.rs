@@ -28,6 +28,13 @@ pub fn read_config(dir: &Path) -> Result<Dinov2Config, EncoderError> {
 
 /// Load `DIR/config.json` and `DIR/model.safetensors` onto `device`.
 pub fn load_hf_dir(dir: &Path, device: &Device) -> Result<(Dinov2Config, Dinov2), EncoderError> {
+    if !dir.is_dir() {
+        return Err(EncoderError::Config(format!(
+            "DINOv2 weights folder {} does not exist: it should hold config.json and \
+             model.safetensors (e.g. a local copy of facebook/dinov2-with-registers-base)",
+            dir.display()
+        )));
+    }
     let config = read_config(dir)?;
     let weights = dir.join("model.safetensors");
     let model = load_weights(&config, &weights, device)?;

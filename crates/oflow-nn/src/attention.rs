@@ -1,0 +1,245 @@
+//! Multi-head self-attention for DiT blocks: fused `qkv` projection with bias, optional
+//! per-head RMSNorm on queries and keys, optional RoPE, an additive or boolean mask, and
+//! key/value caching (past keys and values are prepended to this call's own).
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig, RmsNorm, RmsNormConfig};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Bool, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::rope::RopeTables;
+
+/// Value added to the scores of forbidden pairs. Finite so a fully masked row cannot produce
+/// NaN; `exp` of it underflows to exactly zero, so masked keys have exactly no influence.
+pub const MASKED: f32 = -1.0e9;
+
+/// Attention settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AttentionConfig {
+    /// Model width.
+    pub dim: usize,
+    /// Heads (must divide `dim`).
+    pub heads: usize,
+    /// Per-head RMSNorm on queries and keys (with learned scale).
+    pub qk_norm: bool,
+    /// Epsilon of the qk RMSNorm.
+    pub eps: f64,
+}
+
+/// Self-attention with a fused `qkv` projection and an output projection `proj`.
+#[derive(Module, Debug)]
+pub struct Attention {
+    /// `[dim] → [3·dim]` (queries, keys, values).
+    pub qkv: Linear,
+    /// Per-head RMSNorm of the queries.
+    pub q_norm: Option<RmsNorm>,
+    /// Per-head RMSNorm of the keys.
+    pub k_norm: Option<RmsNorm>,
+    /// Output projection.
+    pub proj: Linear,
+    #[module(skip)]
+    heads: usize,
+}
+
+/// Which key positions each query may attend to.
+#[derive(Debug, Clone)]
+pub enum AttentionMask {
+    /// Added to the scores, `[T_query, T_key]` (0 allowed, large negative forbidden).
+    Additive(Tensor<2>),
+    /// `true` where attending is allowed, `[T_query, T_key]`.
+    Allowed(Tensor<2, Bool>),
+}
+
+impl AttentionMask {
+    fn additive(&self) -> Tensor<2> {
+        match self {
+            Self::Additive(t) => t.clone(),
+            Self::Allowed(allowed) => {
+                let [q, k] = allowed.dims();
+                Tensor::<2>::zeros([q, k], &allowed.device())
+                    .mask_fill(allowed.clone().bool_not(), MASKED)
+            }
+        }
+    }
+}
+
+/// Keys and values of some tokens, `[B, H, T, head_dim]` each (keys normed and rotated).
+#[derive(Debug, Clone)]
+pub struct KeyValue {
+    /// Keys.
+    pub keys: Tensor<4>,
+    /// Values.
+    pub values: Tensor<4>,
+}
+
+impl KeyValue {
+    /// Append `other`'s tokens after these.
+    pub fn concat(&self, other: &KeyValue) -> KeyValue {
+        KeyValue {
+            keys: Tensor::cat(vec![self.keys.clone(), other.keys.clone()], 2),
+            values: Tensor::cat(vec![self.values.clone(), other.values.clone()], 2),
+        }
+    }
+
+    /// Number of tokens.
+    pub fn len(&self) -> usize {
+        self.keys.dims()[2]
+    }
+
+    /// Whether there are no tokens.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl AttentionConfig {
+    /// Build with xavier-uniform projections and zero biases (DiT's init).
+    pub fn init(&self, device: &Device) -> Attention {
+        assert!(self.dim.is_multiple_of(self.heads), "heads must divide dim");
+        let hd = self.dim / self.heads;
+        let xavier = burn::nn::Initializer::XavierUniform { gain: 1.0 };
+        let linear = |out: usize| {
+            let mut l = LinearConfig::new(self.dim, out)
+                .with_initializer(xavier.clone())
+                .init(device);
+            l.bias = l.bias.map(|b| b.map(|t| t.zeros_like()));
+            l
+        };
+        let norm = || {
+            self.qk_norm
+                .then(|| RmsNormConfig::new(hd).with_epsilon(self.eps).init(device))
+        };
+        Attention {
+            qkv: linear(3 * self.dim),
+            q_norm: norm(),
+            k_norm: norm(),
+            proj: linear(self.dim),
+            heads: self.heads,
+        }
+    }
+}
+
+/// `softmax(q·kᵀ/√d + mask)·v`.
+///
+/// # Shapes
+/// `q`: `[B, H, Tq, d]`, `k`, `v`: `[B, H, Tk, d]`, mask `[Tq, Tk]` → `[B, H, Tq, d]`.
+pub fn scaled_dot_product(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    mask: Option<&AttentionMask>,
+) -> Tensor<4> {
+    let d = q.dims()[3];
+    let mut scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (d as f64).sqrt());
+    if let Some(mask) = mask {
+        scores = scores + mask.additive().unsqueeze::<4>();
+    }
+    softmax(scores, 3).matmul(v)
+}
+
+impl Attention {
+    /// Heads.
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+
+    /// Attend from `x` to `past` (if any) followed by `x` itself. Returns the output and the
+    /// keys/values of `x` (for a cache).
+    ///
+    /// # Shapes
+    /// `x`: `[B, T, dim]`; `rope` covers the T tokens of `x`; `mask`: `[T, T_past + T]`;
+    /// output `[B, T, dim]`.
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        rope: Option<&RopeTables>,
+        mask: Option<&AttentionMask>,
+        past: Option<&KeyValue>,
+    ) -> (Tensor<3>, KeyValue) {
+        let [b, t, dim] = x.dims();
+        let h = self.heads;
+        let hd = dim / h;
+        let qkv = self.qkv.forward(x).reshape([b, t, 3, h, hd]);
+        let part = |i: usize| {
+            qkv.clone()
+                .slice([0..b, 0..t, i..i + 1, 0..h, 0..hd])
+                .reshape([b, t, h, hd])
+                .swap_dims(1, 2)
+        };
+        let (mut q, mut k, v) = (part(0), part(1), part(2));
+        if let Some(norm) = &self.q_norm {
+            q = norm.forward(q);
+        }
+        if let Some(norm) = &self.k_norm {
+            k = norm.forward(k);
+        }
+        if let Some(rope) = rope {
+            q = rope.apply(q);
+            k = rope.apply(k);
+        }
+        let own = KeyValue { keys: k, values: v };
+        let all = match past {
+            Some(past) => past.concat(&own),
+            None => own.clone(),
+        };
+        let out = scaled_dot_product(q, all.keys, all.values, mask)
+            .swap_dims(1, 2)
+            .reshape([b, t, dim]);
+        (self.proj.forward(out), own)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Distribution, TensorData};
+
+    fn config() -> AttentionConfig {
+        AttentionConfig {
+            dim: 16,
+            heads: 2,
+            qk_norm: true,
+            eps: 1e-6,
+        }
+    }
+
+    #[test]
+    fn boolean_and_additive_masks_agree_and_block_exactly() {
+        let device = Device::flex();
+        let attn = config().init(&device);
+        let x = Tensor::<3>::random([2, 4, 16], Distribution::Normal(0.0, 1.0), &device);
+        // Causal over 4 tokens.
+        let allowed: Vec<bool> = (0..16).map(|i| i % 4 <= i / 4).collect();
+        let allowed = Tensor::<2, Bool>::from_data(TensorData::new(allowed, [4, 4]), &device);
+        let bool_mask = AttentionMask::Allowed(allowed.clone());
+        let add_mask = AttentionMask::Additive(bool_mask.additive());
+        let (a, _) = attn.forward(x.clone(), None, Some(&bool_mask), None);
+        let (b, _) = attn.forward(x.clone(), None, Some(&add_mask), None);
+        assert!((a.clone() - b).abs().max().into_scalar::<f32>() == 0.0);
+        // Changing the last token leaves the first three outputs bit-identical.
+        let mut y = x.clone();
+        y = y.slice_assign(
+            [0..2, 3..4, 0..16],
+            Tensor::random([2, 1, 16], Distribution::Normal(0.0, 1.0), &device),
+        );
+        let (c, _) = attn.forward(y, None, Some(&bool_mask), None);
+        let early = |t: Tensor<3>| t.slice([0..2, 0..3, 0..16]);
+        assert_eq!(early(a).into_data(), early(c).into_data());
+    }
+
+    #[test]
+    fn cached_keys_give_the_same_output_as_one_pass() {
+        let device = Device::flex();
+        let attn = config().init(&device);
+        let x = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
+        // Tokens 0..4 then 4..6, the second block attending to everything before it.
+        let (full, _) = attn.forward(x.clone(), None, None, None);
+        let (_, past) = attn.forward(x.clone().slice([0..1, 0..4, 0..16]), None, None, None);
+        // The first pass's keys are those of tokens 0..4 alone, same as inside the full pass.
+        let (tail, own) = attn.forward(x.slice([0..1, 4..6, 0..16]), None, None, Some(&past));
+        assert_eq!(own.len(), 2);
+        let want = full.slice([0..1, 4..6, 0..16]);
+        assert!((tail - want).abs().max().into_scalar::<f32>() < 1e-5);
+    }
+}

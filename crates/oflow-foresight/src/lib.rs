@@ -8,6 +8,8 @@
 //! - [`RolloutConfig`] / [`Foresight::rollout`]: M frames × T Euler steps from H clean frames,
 //!   with a KV cache for the history.
 //!
+//! - [`checkpoint`]: safetensors save/load with kind, version, config and tensor checks.
+//!
 //! What it does not do: read datasets or caches, normalize latents (callers pass standardized
 //! latents and keep the statistics), run a training loop, or write checkpoints.
 //!
@@ -34,6 +36,7 @@
 //! assert_eq!(future.dims(), [2, 4, 4, 8]);
 //! ```
 
+pub mod checkpoint;
 mod model;
 mod objective;
 mod rollout;
@@ -53,4 +56,12 @@ pub enum ForesightError {
     /// An input tensor has the wrong shape.
     #[error("foresight input: {0}")]
     Shape(String),
+    /// A checkpoint file is unreadable or does not match its config.
+    #[error("{path}: {message}")]
+    Checkpoint {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        message: String,
+    },
 }

@@ -13,6 +13,7 @@ use burn::tensor::{Bool, Device, Tensor, TensorData};
 use oflow_nn::TIME_SCALE;
 use oflow_nn::attention::{Attention, AttentionConfig, AttentionMask, KeyValue};
 use oflow_nn::embedding::{SinusoidalConfig, TimestepEmbedder, TimestepEmbedderConfig};
+use oflow_nn::init::{xavier_linear, zero_linear};
 use oflow_nn::norm::{layer_norm, modulate};
 use oflow_nn::rope::{RopeConfig, video_positions};
 use serde::{Deserialize, Serialize};
@@ -119,18 +120,8 @@ impl ForesightConfig {
     pub fn init(&self, device: &Device) -> Result<Foresight, ForesightError> {
         self.validate()?;
         let d = self.hidden;
-        let xavier = |i: usize, o: usize| {
-            let mut l = LinearConfig::new(i, o)
-                .with_initializer(Initializer::XavierUniform { gain: 1.0 })
-                .init(device);
-            l.bias = l.bias.map(|b| b.map(|t| t.zeros_like()));
-            l
-        };
-        let zero = |i: usize, o: usize| {
-            LinearConfig::new(i, o)
-                .with_initializer(Initializer::Zeros)
-                .init(device)
-        };
+        let xavier = |i: usize, o: usize| xavier_linear(i, o, device);
+        let zero = |i: usize, o: usize| zero_linear(i, o, device);
         let mlp_width = (d as f64 * self.mlp_ratio).round() as usize;
         let blocks = (0..self.layers)
             .map(|_| DitBlock {

@@ -181,6 +181,17 @@ fn objective_is_reproducible_and_ignores_clean_frames() {
         .grad(&grads)
         .expect("x_embedder gets a gradient");
     assert!(g.abs().max().into_scalar::<f32>() > 0.0);
+    // Zero-initialized biases are parameters too (a bias outside the graph never trains).
+    for bias in [
+        &model.blocks[0].attn.qkv.bias,
+        &model.blocks[1].mlp.fc2.bias,
+        &model.x_embedder.bias,
+    ] {
+        assert!(
+            bias.as_ref().unwrap().grad(&grads).is_some(),
+            "a bias gets no gradient"
+        );
+    }
     // All frames clean: nothing to learn, loss exactly zero.
     let all_clean = DiffusionForcing {
         clean_prob: 1.0,

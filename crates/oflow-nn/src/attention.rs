@@ -3,11 +3,12 @@
 //! key/value caching (past keys and values are prepended to this call's own).
 
 use burn::module::Module;
-use burn::nn::{Linear, LinearConfig, RmsNorm, RmsNormConfig};
+use burn::nn::{Linear, RmsNorm, RmsNormConfig};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Bool, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::init::xavier_linear;
 use crate::rope::RopeTables;
 
 /// Value added to the scores of forbidden pairs. Finite so a fully masked row cannot produce
@@ -98,14 +99,7 @@ impl AttentionConfig {
     pub fn init(&self, device: &Device) -> Attention {
         assert!(self.dim.is_multiple_of(self.heads), "heads must divide dim");
         let hd = self.dim / self.heads;
-        let xavier = burn::nn::Initializer::XavierUniform { gain: 1.0 };
-        let linear = |out: usize| {
-            let mut l = LinearConfig::new(self.dim, out)
-                .with_initializer(xavier.clone())
-                .init(device);
-            l.bias = l.bias.map(|b| b.map(|t| t.zeros_like()));
-            l
-        };
+        let linear = |out: usize| xavier_linear(self.dim, out, device);
         let norm = || {
             self.qk_norm
                 .then(|| RmsNormConfig::new(hd).with_epsilon(self.eps).init(device))

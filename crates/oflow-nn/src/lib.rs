@@ -1,6 +1,6 @@
 //! Neural building blocks shared by oflow's models: the project's single flow-matching
 //! convention ([`flow`]: path, target, time samplers, Euler integration), deterministic noise
-//! ([`noise`]), and the DiT layers ([`embedding`], [`norm`], [`attention`], [`rope`]) that the
+//! ([`noise`]), stable parameter ids for resumable optimizers ([`params`]), and the DiT layers ([`embedding`], [`norm`], [`attention`], [`rope`]) that the
 //! foresight model and the action expert are built from.
 //!
 //! What it does not do: define a model, own a training loop, or read data. Models compose
@@ -27,8 +27,10 @@
 pub mod attention;
 pub mod embedding;
 pub mod flow;
+pub mod init;
 pub mod noise;
 pub mod norm;
+pub mod params;
 pub mod rope;
 
 pub use attention::{Attention, AttentionConfig, AttentionMask, KeyValue};

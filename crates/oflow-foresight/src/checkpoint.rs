@@ -1,0 +1,175 @@
+//! Foresight checkpoints: one safetensors file holding the weights (by module path, e.g.
+//! `blocks.3.attn.qkv.weight`) and string metadata.
+//!
+//! Required `__metadata__` keys: `oflow.format_version` ([`FORMAT_VERSION`]), `oflow.kind`
+//! (`foresight`) and `oflow.config`, a JSON object whose `model` field is the
+//! [`ForesightConfig`]. Callers add their own keys (step, normalization statistics, encoder
+//! identity); they come back untouched from [`load`]. Loading checks the kind, the version, the
+//! config and every tensor's name and shape, and names the file and the offending tensor.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+
+use crate::{Foresight, ForesightConfig, ForesightError};
+
+/// Checkpoint layout version written and read by this crate.
+pub const FORMAT_VERSION: &str = "1";
+/// `oflow.kind` of foresight checkpoints.
+pub const KIND: &str = "foresight";
+
+/// Metadata key of the format version.
+pub const KEY_FORMAT_VERSION: &str = "oflow.format_version";
+/// Metadata key of the kind.
+pub const KEY_KIND: &str = "oflow.kind";
+/// Metadata key of the resolved config (JSON, with the architecture under `model`).
+pub const KEY_CONFIG: &str = "oflow.config";
+
+fn file_err(path: &Path, message: impl Into<String>) -> ForesightError {
+    ForesightError::Checkpoint {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Serialize `model` with `metadata` (which must include [`KEY_CONFIG`]; kind and version are
+/// added) to safetensors bytes. Write them with an atomic file write.
+pub fn to_bytes(
+    model: &Foresight,
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>, ForesightError> {
+    let config = metadata.get(KEY_CONFIG).ok_or_else(|| {
+        ForesightError::Config(format!("checkpoint metadata lacks '{KEY_CONFIG}'"))
+    })?;
+    let stored = model_config(config).map_err(ForesightError::Config)?;
+    if &stored != model.config() {
+        return Err(ForesightError::Config(
+            "the 'model' table of oflow.config differs from the model being saved".into(),
+        ));
+    }
+    let mut store = SafetensorsStore::from_bytes(None);
+    for (k, v) in metadata {
+        store = store.metadata(k.clone(), v.clone());
+    }
+    store = store
+        .metadata(KEY_KIND, KIND)
+        .metadata(KEY_FORMAT_VERSION, FORMAT_VERSION);
+    model
+        .save_into(&mut store)
+        .map_err(|e| ForesightError::Config(format!("serializing weights: {e}")))?;
+    store
+        .get_bytes()
+        .map_err(|e| ForesightError::Config(format!("serializing weights: {e}")))
+}
+
+fn model_config(config_json: &str) -> Result<ForesightConfig, String> {
+    let value: serde_json::Value =
+        serde_json::from_str(config_json).map_err(|e| format!("{KEY_CONFIG} is not JSON: {e}"))?;
+    let model = value
+        .get("model")
+        .ok_or_else(|| format!("{KEY_CONFIG} has no 'model' table"))?;
+    serde_json::from_value(model.clone()).map_err(|e| format!("{KEY_CONFIG}.model: {e}"))
+}
+
+/// Read the metadata of a checkpoint file without loading weights.
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, ForesightError> {
+    let bytes = std::fs::read(path).map_err(|e| file_err(path, e.to_string()))?;
+    metadata_of(path, &bytes)
+}
+
+fn metadata_of(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, String>, ForesightError> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
+        file_err(
+            path,
+            format!("not a readable safetensors file ({e}): truncated or another format?"),
+        )
+    })?;
+    // The header parsed; make sure the data it describes is all there.
+    safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| file_err(path, format!("tensor data is incomplete ({e}): truncated?")))?;
+    Ok(meta
+        .metadata()
+        .clone()
+        .map(|m| m.into_iter().collect())
+        .unwrap_or_default())
+}
+
+/// Load a foresight checkpoint: the model and all its metadata.
+pub fn load(
+    path: &Path,
+    device: &Device,
+) -> Result<(Foresight, BTreeMap<String, String>), ForesightError> {
+    let bytes = std::fs::read(path).map_err(|e| file_err(path, e.to_string()))?;
+    let metadata = metadata_of(path, &bytes)?;
+    let kind = metadata.get(KEY_KIND).map(String::as_str).unwrap_or("");
+    if kind != KIND {
+        return Err(file_err(
+            path,
+            format!(
+                "{KEY_KIND} is '{kind}', expected '{KIND}': this is not a foresight checkpoint"
+            ),
+        ));
+    }
+    let version = metadata
+        .get(KEY_FORMAT_VERSION)
+        .map(String::as_str)
+        .unwrap_or("");
+    if version != FORMAT_VERSION {
+        return Err(file_err(
+            path,
+            format!(
+                "{KEY_FORMAT_VERSION} is '{version}', this build reads version {FORMAT_VERSION}"
+            ),
+        ));
+    }
+    let config_json = metadata
+        .get(KEY_CONFIG)
+        .ok_or_else(|| file_err(path, format!("metadata lacks '{KEY_CONFIG}'")))?;
+    let config = model_config(config_json).map_err(|m| file_err(path, m))?;
+    let mut model = config
+        .init(device)
+        .map_err(|e| file_err(path, e.to_string()))?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .validate(false)
+        .allow_partial(true);
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| file_err(path, e.to_string()))?;
+    let mut problems: Vec<String> = result
+        .errors
+        .iter()
+        .map(|e| match e {
+            ApplyError::ShapeMismatch {
+                path,
+                expected,
+                found,
+            } => format!(
+                "tensor '{path}' has shape {:?}, the config needs {:?}",
+                found.as_slice(),
+                expected.as_slice()
+            ),
+            other => format!("{other:?}"),
+        })
+        .collect();
+    problems.extend(
+        result
+            .missing
+            .iter()
+            .map(|(p, _)| format!("tensor '{p}' is missing")),
+    );
+    problems.extend(
+        result
+            .unused
+            .iter()
+            .map(|p| format!("tensor '{p}' is not part of the configured model")),
+    );
+    if !problems.is_empty() {
+        return Err(file_err(
+            path,
+            format!("weights do not match oflow.config: {}", problems.join("; ")),
+        ));
+    }
+    Ok((model, metadata))
+}

@@ -1,0 +1,528 @@
+//! Stage I: train the foresight model on tubes from a latent cache.
+//!
+//! Run folder:
+//!
+//! ```text
+//! DIR/foresight.safetensors   weights + metadata (config, step, normalization, encoder, dataset)
+//! DIR/optimizer.bin           AdamW state (burn's optimizer record), for --resume
+//! DIR/trainer_state.json      step and the SHA-256 of the two files above
+//! DIR/metrics.jsonl           one line per optimizer step
+//! ```
+//!
+//! Every random draw derives from `(seed, step)` and parameter ids from module paths, so a run
+//! interrupted after a checkpoint and resumed reproduces the uninterrupted loss curve. A loss
+//! that is not finite stops the run before the update; the last checkpoint on disk stays.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use oflow_core::artifact::{sha256_bytes, write_atomic};
+use oflow_foresight::checkpoint::{self, KEY_CONFIG};
+use oflow_foresight::{DiffusionForcing, Foresight, ForesightConfig, RolloutConfig};
+use oflow_latents::LatentCache;
+use oflow_nn::noise::{Stream, rng_for};
+use oflow_nn::params::stable_param_ids;
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+use crate::schedule::{Decay, LrSchedule};
+use crate::tubes::TubeSampler;
+
+/// File names inside a run folder.
+pub const CHECKPOINT_FILE: &str = "foresight.safetensors";
+/// Optimizer state file.
+pub const OPTIMIZER_FILE: &str = "optimizer.bin";
+/// Resume bookkeeping.
+pub const STATE_FILE: &str = "trainer_state.json";
+/// Per-step metrics.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+/// Optimization settings of a stage-I run (`[train]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSettings {
+    /// Optimizer steps.
+    pub steps: u64,
+    /// Tubes per micro-batch.
+    pub batch_size: usize,
+    /// Frames per training tube (paper: 10).
+    #[serde(default = "d_tube_frames")]
+    pub tube_frames: usize,
+    /// Control steps between consecutive frames (default 4: M = 4 frames cover 16 actions).
+    #[serde(default = "d_stride")]
+    pub stride: usize,
+    /// Peak learning rate (paper: 1e-4).
+    #[serde(default = "d_lr")]
+    pub lr: f64,
+    /// AdamW weight decay (paper: 0).
+    #[serde(default)]
+    pub weight_decay: f32,
+    /// AdamW betas.
+    #[serde(default = "d_betas")]
+    pub betas: [f32; 2],
+    /// AdamW epsilon.
+    #[serde(default = "d_eps")]
+    pub eps: f32,
+    /// Linear warmup steps.
+    #[serde(default)]
+    pub warmup_steps: u64,
+    /// Decay after warmup: "cosine" or "constant".
+    #[serde(default)]
+    pub decay: Decay,
+    /// Final LR as a fraction of the peak (cosine).
+    #[serde(default)]
+    pub min_lr_ratio: f64,
+    /// Global gradient-norm clip (paper: 1.0); absent disables clipping.
+    #[serde(default = "d_clip")]
+    pub grad_clip: Option<f64>,
+    /// Micro-batches per optimizer step.
+    #[serde(default = "d_one")]
+    pub accumulation: usize,
+    /// Seed of initialization and of every random draw.
+    #[serde(default)]
+    pub seed: u64,
+    /// Write a checkpoint every N steps (and at the end).
+    #[serde(default = "d_checkpoint_every")]
+    pub checkpoint_every: u64,
+}
+
+fn d_tube_frames() -> usize {
+    10
+}
+fn d_stride() -> usize {
+    4
+}
+fn d_lr() -> f64 {
+    1e-4
+}
+fn d_betas() -> [f32; 2] {
+    [0.9, 0.999]
+}
+fn d_eps() -> f32 {
+    1e-8
+}
+fn d_clip() -> Option<f64> {
+    Some(1.0)
+}
+fn d_one() -> usize {
+    1
+}
+fn d_checkpoint_every() -> u64 {
+    1000
+}
+
+/// The stage-I part of a config: model, objective, rollout and optimization.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ForesightTrainConfig {
+    /// Architecture.
+    pub model: ForesightConfig,
+    /// Diffusion-Forcing settings.
+    #[serde(default)]
+    pub objective: DiffusionForcing,
+    /// Rollout used at evaluation and by the policy.
+    #[serde(default)]
+    pub rollout: RolloutConfig,
+    /// Optimization.
+    pub train: TrainSettings,
+}
+
+/// How to run.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from the run folder's checkpoint and optimizer state.
+    pub resume: bool,
+    /// Stop after this many completed steps (simulates an interruption; tests use it).
+    pub stop_after: Option<u64>,
+}
+
+/// One optimizer step, as logged to `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepReport {
+    /// Steps completed (1-based).
+    pub step: u64,
+    /// Mean training loss over the step's micro-batches (before the update).
+    pub loss: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Noised (loss-bearing) frames in the step.
+    pub noised_frames: usize,
+    /// Training tubes per second over the step.
+    pub tubes_per_s: f64,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps completed in total.
+    pub steps: u64,
+    /// Last step's loss.
+    pub final_loss: f64,
+    /// The checkpoint.
+    pub checkpoint: PathBuf,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainerState {
+    step: u64,
+    checkpoint_sha256: String,
+    optimizer_sha256: String,
+}
+
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    parts: Vec<Tensor<1>>,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            self.parts.push(g.square().sum());
+        }
+    }
+}
+
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    factor: f32,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let id: ParamId = param.id;
+        if let Some(g) = self.grads.remove::<D>(id) {
+            self.grads.register(id, g * self.factor);
+        }
+    }
+}
+
+/// Average accumulated gradients and clip their global norm; returns the norm before clipping.
+fn average_and_clip(
+    model: &Foresight,
+    grads: &mut GradientsParams,
+    micro_batches: usize,
+    clip: Option<f64>,
+) -> f64 {
+    let mut norm = SquaredNorm {
+        grads,
+        parts: Vec::new(),
+    };
+    model.visit(&mut norm);
+    let total = if norm.parts.is_empty() {
+        0.0
+    } else {
+        Tensor::cat(norm.parts, 0).sum().into_scalar::<f32>() as f64
+    };
+    let grad_norm = total.sqrt() / micro_batches as f64;
+    let mut factor = 1.0 / micro_batches as f64;
+    if let Some(max) = clip
+        && grad_norm > max
+    {
+        factor *= max / (grad_norm + 1e-6);
+    }
+    if factor != 1.0 {
+        model.visit(&mut Scale {
+            grads,
+            factor: factor as f32,
+        });
+    }
+    grad_norm
+}
+
+fn optimizer(settings: &TrainSettings) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_beta_1(settings.betas[0])
+        .with_beta_2(settings.betas[1])
+        .with_epsilon(settings.eps)
+        .with_weight_decay(settings.weight_decay)
+        .init()
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+struct Run<'a> {
+    dir: &'a Path,
+    config: &'a ForesightTrainConfig,
+    metadata: BTreeMap<String, String>,
+}
+
+impl Run<'_> {
+    fn save(
+        &self,
+        model: &Foresight,
+        optim: &ModuleOptimizer,
+        step: u64,
+    ) -> Result<(), TrainError> {
+        let mut metadata = self.metadata.clone();
+        metadata.insert("oflow.step".into(), step.to_string());
+        let weights = checkpoint::to_bytes(model, &metadata)?;
+        let state = optim
+            .into_bytes()
+            .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
+        let ckpt = self.dir.join(CHECKPOINT_FILE);
+        let opt = self.dir.join(OPTIMIZER_FILE);
+        write_atomic(&ckpt, &weights)?;
+        write_atomic(&opt, &state)?;
+        // Written last: a crash between the writes leaves hashes that do not match, and resume
+        // refuses instead of pairing weights with another step's optimizer state.
+        let record = TrainerState {
+            step,
+            checkpoint_sha256: sha256_bytes(&weights),
+            optimizer_sha256: sha256_bytes(&state),
+        };
+        write_atomic(
+            &self.dir.join(STATE_FILE),
+            serde_json::to_string_pretty(&record)
+                .expect("state serializes")
+                .as_bytes(),
+        )?;
+        Ok(())
+    }
+
+    /// Load the checkpoint and optimizer state for resuming; returns the step.
+    fn restore(&self, device: &Device) -> Result<(Foresight, ModuleOptimizer, u64), TrainError> {
+        let state_path = self.dir.join(STATE_FILE);
+        let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
+            path: state_path.clone(),
+            message: format!("{e}: nothing to resume (start without --resume)"),
+        })?;
+        let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
+            path: state_path.clone(),
+            message: e.to_string(),
+        })?;
+        let ckpt = self.dir.join(CHECKPOINT_FILE);
+        let opt = self.dir.join(OPTIMIZER_FILE);
+        let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
+        let optim_bytes = std::fs::read(&opt).map_err(io(&opt))?;
+        if sha256_bytes(&weights) != state.checkpoint_sha256
+            || sha256_bytes(&optim_bytes) != state.optimizer_sha256
+        {
+            return Err(TrainError::Resume(format!(
+                "{} and {} do not belong to step {} recorded in {} (interrupted while saving?)",
+                ckpt.display(),
+                opt.display(),
+                state.step,
+                state_path.display()
+            )));
+        }
+        let (model, metadata) = checkpoint::load(&ckpt, device)?;
+        let saved: serde_json::Value = serde_json::from_str(&metadata[KEY_CONFIG])
+            .map_err(|e| TrainError::Resume(format!("{}: {KEY_CONFIG}: {e}", ckpt.display())))?;
+        let now: serde_json::Value =
+            serde_json::from_str(&self.metadata[KEY_CONFIG]).expect("config serializes");
+        for key in ["model", "objective", "train"] {
+            if saved.get(key) != now.get(key) {
+                return Err(TrainError::Resume(format!(
+                    "{}: the [{key}] section differs from the config given; resume with the run's own config ({})",
+                    ckpt.display(),
+                    self.dir.join("config.toml").display()
+                )));
+            }
+        }
+        for key in ["oflow.encoder_digest", "oflow.dataset_sha256"] {
+            if metadata.get(key) != self.metadata.get(key) {
+                return Err(TrainError::Resume(format!(
+                    "{}: {key} is {:?} but the latent cache gives {:?}",
+                    ckpt.display(),
+                    metadata.get(key),
+                    self.metadata.get(key)
+                )));
+            }
+        }
+        let optim = optimizer(&self.config.train)
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(optim_bytes))
+            .map_err(|e| TrainError::Resume(format!("{}: {e:?}", opt.display())))?;
+        Ok((stable_param_ids(model), optim, state.step))
+    }
+}
+
+/// Keep only metrics lines up to `step` (a resumed run rewrites what came after).
+fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|line| serde_json::from_str::<StepReport>(line).is_ok_and(|r| r.step <= step))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write_atomic(path, kept.as_bytes())?;
+    Ok(())
+}
+
+/// Train (or resume) a foresight model on `cache`, writing into `dir`.
+///
+/// `resolved_config` is the whole resolved config as JSON (data and encoder sections
+/// included); it is stored as `oflow.config` with this stage's sections filled in.
+pub fn train_foresight(
+    config: &ForesightTrainConfig,
+    resolved_config: serde_json::Value,
+    cache: &LatentCache,
+    dir: &Path,
+    device: &Device,
+    options: &RunOptions,
+    mut observer: impl FnMut(&StepReport),
+) -> Result<TrainSummary, TrainError> {
+    let t = &config.train;
+    if t.steps == 0 || t.batch_size == 0 || t.accumulation == 0 || t.checkpoint_every == 0 {
+        return Err(TrainError::Config(
+            "train.steps, batch_size, accumulation and checkpoint_every must be positive".into(),
+        ));
+    }
+    let m = cache.manifest();
+    if m.dim != config.model.latent_dim || m.grid != config.model.grid {
+        return Err(TrainError::Config(format!(
+            "the cache {} holds {}x{} tokens of width {}, but [model] expects grid {:?} and latent_dim {}",
+            cache.root().display(),
+            m.grid[0],
+            m.grid[1],
+            m.dim,
+            config.model.grid,
+            config.model.latent_dim
+        )));
+    }
+    let sampler = TubeSampler::new(cache.clone(), t.tube_frames, t.stride, None)?;
+    let (mean, std) = sampler.normalization();
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+
+    let mut full = match resolved_config {
+        serde_json::Value::Object(map) => map,
+        _ => serde_json::Map::new(),
+    };
+    let typed = serde_json::to_value(config).expect("config serializes");
+    for (k, v) in typed.as_object().expect("config is an object") {
+        full.insert(k.clone(), v.clone());
+    }
+    let metadata = BTreeMap::from([
+        (
+            KEY_CONFIG.to_string(),
+            serde_json::Value::Object(full).to_string(),
+        ),
+        (
+            "oflow.normalization".to_string(),
+            serde_json::json!({ "kind": "per-channel standardization", "mean": mean, "std": std })
+                .to_string(),
+        ),
+        (
+            "oflow.encoder".to_string(),
+            serde_json::to_string(&m.encoder).expect("identity serializes"),
+        ),
+        ("oflow.encoder_digest".to_string(), m.encoder_digest.clone()),
+        (
+            "oflow.dataset".to_string(),
+            serde_json::to_string(&m.dataset).expect("identity serializes"),
+        ),
+        ("oflow.dataset_sha256".to_string(), m.dataset.sha256.clone()),
+    ]);
+    let run = Run {
+        dir,
+        config,
+        metadata,
+    };
+    let train_device = device.clone().autodiff();
+    let metrics_path = dir.join(METRICS_FILE);
+    let (mut model, mut optim, start) = if options.resume {
+        let (model, optim, step) = run.restore(&train_device)?;
+        truncate_metrics(&metrics_path, step)?;
+        (model, optim, step)
+    } else {
+        if dir.join(STATE_FILE).exists() {
+            return Err(TrainError::Resume(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another run folder",
+                dir.display()
+            )));
+        }
+        train_device.seed(t.seed);
+        let model = stable_param_ids(config.model.init(&train_device)?);
+        let _ = std::fs::remove_file(&metrics_path);
+        (model, optimizer(t), 0)
+    };
+    let schedule = LrSchedule {
+        lr: t.lr,
+        warmup_steps: t.warmup_steps,
+        decay: t.decay,
+        min_lr_ratio: t.min_lr_ratio,
+        total_steps: t.steps,
+    };
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io(&metrics_path))?;
+    let mut last_loss = f64::NAN;
+    let mut completed = start;
+    for step in start..t.steps {
+        let started = Instant::now();
+        let lr = schedule.at(step);
+        let mut accumulator = GradientsAccumulator::<Foresight>::new();
+        let mut loss_sum = 0.0;
+        let mut noised = 0;
+        for micro in 0..t.accumulation {
+            let draw = step * t.accumulation as u64 + micro as u64;
+            let tube = sampler.batch(
+                &mut rng_for(t.seed, draw, Stream::Batch),
+                t.batch_size,
+                &train_device,
+            )?;
+            let (loss, info) = config.objective.loss(&model, tube, t.seed, draw)?;
+            let value = loss.clone().into_scalar::<f32>() as f64;
+            if !value.is_finite() {
+                return Err(TrainError::NonFinite {
+                    step: step + 1,
+                    loss: value,
+                    checkpoint: (completed > 0 || options.resume)
+                        .then(|| dir.join(CHECKPOINT_FILE)),
+                });
+            }
+            loss_sum += value;
+            noised += info.noised_frames;
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            accumulator.accumulate(&model, grads);
+        }
+        let mut grads = accumulator.grads();
+        let grad_norm = average_and_clip(&model, &mut grads, t.accumulation, t.grad_clip);
+        model = optim.step(lr, model, grads);
+        completed = step + 1;
+        last_loss = loss_sum / t.accumulation as f64;
+        let report = StepReport {
+            step: completed,
+            loss: last_loss,
+            lr,
+            grad_norm,
+            noised_frames: noised,
+            tubes_per_s: (t.batch_size * t.accumulation) as f64
+                / started.elapsed().as_secs_f64().max(1e-9),
+        };
+        writeln!(
+            metrics,
+            "{}",
+            serde_json::to_string(&report).expect("report serializes")
+        )
+        .map_err(io(&metrics_path))?;
+        observer(&report);
+        let stop = options.stop_after.is_some_and(|s| completed >= s);
+        if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
+            run.save(&model, &optim, completed)?;
+        }
+        if stop {
+            break;
+        }
+    }
+    metrics.flush().map_err(io(&metrics_path))?;
+    Ok(TrainSummary {
+        steps: completed,
+        final_loss: last_loss,
+        checkpoint: dir.join(CHECKPOINT_FILE),
+    })
+}

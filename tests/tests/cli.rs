@@ -437,3 +437,133 @@ fn encoder_pca_maps_are_deterministic_figures() {
         "{err}"
     );
 }
+
+const TINY_STAGE1: &str = r#"
+[data]
+sim = { tasks = ["conveyor-pick"], episodes = 3, seed = 0, image_size = 56 }
+
+[encoder]
+kind = "pixel-patch"
+patch = 14
+dim = 16
+
+[model]
+latent_dim = 16
+grid = [4, 4]
+hidden = 32
+layers = 1
+heads = 2
+rope_axes = [4, 6, 6]
+freq_dim = 32
+
+[rollout]
+frames = 2
+steps = 2
+
+[train]
+steps = 4
+batch_size = 2
+tube_frames = 3
+stride = 4
+lr = 1e-3
+checkpoint_every = 2
+"#;
+
+#[test]
+fn train_foresight_then_evaluate_against_baselines() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("tiny.toml");
+    std::fs::write(&config, TINY_STAGE1).unwrap();
+    let run_dir = dir.path().join("run");
+    let args = [
+        "train-foresight",
+        "--config",
+        config.to_str().unwrap(),
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+    ];
+    let out = oflow(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for file in [
+        "foresight.safetensors",
+        "optimizer.bin",
+        "config.toml",
+        "metrics.jsonl",
+        "loss.png",
+        "latents/manifest.json",
+        "data/meta/info.json",
+    ] {
+        assert!(run_dir.join(file).exists(), "{file} missing");
+    }
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 4);
+    // The resolved config is a loadable config.
+    let resolved = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(
+        resolved.contains("[model]") && resolved.contains("pixel-patch"),
+        "{resolved}"
+    );
+
+    // A finished run is not overwritten; --resume of a finished run is a no-op that succeeds.
+    let err = err_line(&args);
+    assert!(err.contains("--resume"), "{err}");
+    let mut resume = args.to_vec();
+    resume.push("--resume");
+    let out = oflow(&resume);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let checkpoint = run_dir.join("foresight.safetensors");
+    let report = ok_json(&[
+        "foresight",
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--dataset",
+        run_dir.join("data").to_str().unwrap(),
+        "--json",
+    ]);
+    for key in ["model_mse", "copy_last_mse", "linear_mse", "model_cos"] {
+        let values = report[key]
+            .as_array()
+            .unwrap_or_else(|| panic!("{key}: {report}"));
+        assert_eq!(values.len(), 2, "{key}");
+        assert!(values.iter().all(|v| v.as_f64().unwrap().is_finite()));
+    }
+    assert!(report["starts"].as_u64().unwrap() > 0);
+
+    // Bad checkpoints and configs fail with one line naming the file.
+    let bytes = std::fs::read(&checkpoint).unwrap();
+    let truncated = dir.path().join("cut.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    let err = err_line(&[
+        "foresight",
+        "eval",
+        "--checkpoint",
+        truncated.to_str().unwrap(),
+        "--dataset",
+        "x",
+    ]);
+    assert!(err.contains("cut.safetensors"), "{err}");
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        TINY_STAGE1.replace("layers = 1", "layers = 1\nlayerz = 2"),
+    )
+    .unwrap();
+    let err = err_line(&[
+        "train-foresight",
+        "--config",
+        bad.to_str().unwrap(),
+        "--run-dir",
+        dir.path().join("r2").to_str().unwrap(),
+    ]);
+    assert!(err.contains("bad.toml") && err.contains("layerz"), "{err}");
+}

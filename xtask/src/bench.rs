@@ -1,4 +1,4 @@
-//! `cargo xtask bench <sim|data|encoder|all>`: release-build benchmarks. Each is a `harness = false`
+//! `cargo xtask bench <sim|data|encoder|foresight|all>`: release-build benchmarks. Each is a `harness = false`
 //! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
 //! machine it ran on.
 
@@ -12,12 +12,16 @@ pub fn run(args: &[String]) -> Result<()> {
         "sim" => &[("oflow-sim", "sim")],
         "data" => &[("oflow-data", "data")],
         "encoder" => &[("oflow-encoder", "encoder")],
+        "foresight" => &[("oflow-foresight", "foresight")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
             ("oflow-encoder", "encoder"),
+            ("oflow-foresight", "foresight"),
         ],
-        other => bail!("unknown benchmark '{other}': expected sim, data, encoder or all"),
+        other => {
+            bail!("unknown benchmark '{other}': expected sim, data, encoder, foresight or all")
+        }
     };
     for (package, bench) in targets {
         phase(&format!("bench {bench}"), || {

@@ -4,6 +4,7 @@
 mod bench;
 mod demo;
 mod test;
+mod train;
 
 use std::process::Command;
 use std::time::Instant;
@@ -27,18 +28,22 @@ fn run() -> Result<()> {
         "test" => test::run(rest),
         "bench" => bench::run(rest),
         "demo" => demo::run(rest),
+        "train-foresight" => train::foresight(rest),
         "help" | "--help" | "-h" => {
             eprintln!(
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
-                 bench <sim|data|encoder|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
-                 demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task"
+                 bench <sim|data|encoder|foresight|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task\n  \
+                 train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training"
             );
             Ok(())
         }
         other => {
-            bail!("unknown task '{other}': expected test, bench or demo (see `cargo xtask help`)")
+            bail!(
+                "unknown task '{other}': expected test, bench, demo or train-foresight (see `cargo xtask help`)"
+            )
         }
     }
 }

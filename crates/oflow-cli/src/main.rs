@@ -8,7 +8,9 @@
 mod dataset_cmd;
 mod device_cmd;
 mod encoder_cmd;
+mod foresight_cmd;
 mod latents_cmd;
+mod plot;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -40,6 +42,11 @@ enum Command {
     /// Latent caches made by `encode-dataset`.
     #[command(subcommand)]
     Cache(latents_cmd::CacheCommand),
+    /// Stage I: collect or open the data, build the latent cache, train the foresight model.
+    TrainForesight(foresight_cmd::TrainArgs),
+    /// Foresight checkpoints: evaluation.
+    #[command(subcommand)]
+    Foresight(foresight_cmd::ForesightCommand),
     /// Compute backends.
     #[command(subcommand)]
     Device(DeviceCommand),
@@ -60,6 +67,8 @@ fn main() {
         Command::Encoder(cmd) => encoder_cmd::run(cmd),
         Command::EncodeDataset(args) => latents_cmd::encode(args),
         Command::Cache(cmd) => latents_cmd::run(cmd),
+        Command::TrainForesight(args) => foresight_cmd::train(args),
+        Command::Foresight(cmd) => foresight_cmd::run(cmd),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

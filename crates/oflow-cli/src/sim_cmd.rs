@@ -165,9 +165,29 @@ fn record_episode(config: &EnvConfig) -> Result<(bool, String, Vec<FrameRecord>)
     Ok((env.success(), env.instruction().to_string(), frames))
 }
 
-fn collect(args: CollectArgs) -> Result<()> {
-    let tasks = parse_tasks(&args.task)?;
-    if args.episodes == 0 {
+/// What a collection run wrote.
+pub struct Collected {
+    /// The dataset folder.
+    pub out: PathBuf,
+    /// Episodes written.
+    pub episodes: usize,
+    /// Frames written.
+    pub frames: usize,
+    /// Failed expert runs that were skipped.
+    pub skipped: usize,
+}
+
+/// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
+/// LeRobot v2.1 dataset at `out`.
+pub fn collect_dataset(
+    tasks: &[Task],
+    episodes: usize,
+    seed: u64,
+    size: u32,
+    out: &Path,
+    overwrite: bool,
+) -> Result<Collected> {
+    if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
     let spec = DatasetSpec {
@@ -175,47 +195,47 @@ fn collect(args: CollectArgs) -> Result<()> {
         robot_type: "oflow-sim-planar-gripper".into(),
         cameras: vec![CameraSpec {
             name: CAMERA_NAME.into(),
-            height: args.size,
-            width: args.size,
+            height: size,
+            width: size,
         }],
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
     };
-    let mut writer = DatasetWriter::create(&args.out, spec, args.overwrite)
-        .with_context(|| format!("creating dataset {}", args.out.display()))?;
-    let bar = crate::progress((tasks.len() * args.episodes) as u64, "collect");
+    let mut writer = DatasetWriter::create(out, spec, overwrite)
+        .with_context(|| format!("creating dataset {}", out.display()))?;
+    let bar = crate::progress((tasks.len() * episodes) as u64, "collect");
     let mut provenance = Vec::new();
     let mut frames_written = 0usize;
     let mut skipped = Vec::new();
-    for task in &tasks {
-        let mut seed = args.seed;
+    for task in tasks {
+        let mut next_seed = seed;
         let mut recorded = 0;
-        while recorded < args.episodes {
-            if seed >= args.seed + 2 * args.episodes as u64 + 10 {
+        while recorded < episodes {
+            if next_seed >= seed + 2 * episodes as u64 + 10 {
                 bail!(
                     "the {task} expert failed too often (seeds {skipped:?}); nothing was written"
                 );
             }
-            let config = EnvConfig::new(*task, seed).with_image_size(args.size);
+            let config = EnvConfig::new(*task, next_seed).with_image_size(size);
             let (success, instruction, frames) = record_episode(&config)?;
             if success {
                 writer.add_episode(&instruction, &frames)?;
                 frames_written += frames.len();
-                provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": seed, "length": frames.len()}));
+                provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": next_seed, "length": frames.len()}));
                 recorded += 1;
                 bar.inc(1);
-                bar.set_message(format!("{task} seed {seed}"));
+                bar.set_message(format!("{task} seed {next_seed}"));
             } else {
-                skipped.push(json!({"task": task.name(), "seed": seed}));
+                skipped.push(json!({"task": task.name(), "seed": next_seed}));
             }
-            seed += 1;
+            next_seed += 1;
         }
     }
     bar.finish_and_clear();
     let meta = json!({
         "generator": "oflow-sim",
         "version": env!("CARGO_PKG_VERSION"),
-        "image_size": args.size,
+        "image_size": size,
         "control_hz": CONTROL_HZ,
         "state_names": STATE_NAMES,
         "action_names": ACTION_NAMES,
@@ -228,17 +248,36 @@ fn collect(args: CollectArgs) -> Result<()> {
     )?;
     let episodes = writer.episodes();
     let out = writer.finish()?;
-    let frames = frames_written;
+    Ok(Collected {
+        out,
+        episodes,
+        frames: frames_written,
+        skipped: skipped.len(),
+    })
+}
+
+fn collect(args: CollectArgs) -> Result<()> {
+    let tasks = parse_tasks(&args.task)?;
+    let c = collect_dataset(
+        &tasks,
+        args.episodes,
+        args.seed,
+        args.size,
+        &args.out,
+        args.overwrite,
+    )?;
     if args.json {
         println!(
             "{}",
-            json!({"out": out, "episodes": episodes, "frames": frames, "skipped": skipped.len()})
+            json!({"out": c.out, "episodes": c.episodes, "frames": c.frames, "skipped": c.skipped})
         );
     } else {
         eprintln!(
-            "wrote {episodes} episodes ({frames} frames) to {}; skipped {} failed expert runs",
-            out.display(),
-            skipped.len()
+            "wrote {} episodes ({} frames) to {}; skipped {} failed expert runs",
+            c.episodes,
+            c.frames,
+            c.out.display(),
+            c.skipped
         );
     }
     Ok(())

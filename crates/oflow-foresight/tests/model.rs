@@ -214,6 +214,6 @@ fn paper_config_has_the_expected_size() {
         + (256 * 768 + 768 + 768 * 768 + 768)
         + (768 * 1536 + 1536 + 768 * 768 + 768);
     assert_eq!(params, 12 * block + rest);
-    // 130.6 M: FAR-B's size; the paper rounds its foresight model to "about 0.2B".
+    // 130.7 M: FAR-B's size; the paper rounds its foresight model to "about 0.2B".
     assert!((120_000_000..140_000_000).contains(&params), "{params}");
 }

@@ -438,7 +438,7 @@ pub fn train_foresight(
         (model, optim, step)
     } else {
         if dir.join(STATE_FILE).exists() {
-            return Err(TrainError::Resume(format!(
+            return Err(TrainError::Config(format!(
                 "{} already holds a run: pass --resume to continue it, or choose another run folder",
                 dir.display()
             )));

@@ -4,8 +4,10 @@
 //! PCA uses faer's symmetric eigensolver on the feature covariance; one fit can color several
 //! sets of features (ground-truth and predicted latents) so their colors are comparable.
 //!
-//! What it does not do: run encoders or models, read datasets, or draw text. Callers produce
-//! feature arrays and decide the layout.
+//! Also: line plots of training curves with axes and labels ([`plot`]).
+//!
+//! What it does not do: run encoders or models or read datasets. Callers produce feature
+//! arrays and decide the layout.
 //!
 //! # Example
 //!
@@ -27,9 +29,11 @@
 
 mod image;
 mod pca;
+pub mod plot;
 
 pub use image::{Image, panel_grid};
 pub use pca::{Pca, RgbRange};
+pub use plot::{LinePlot, Series};
 
 /// Visualization errors.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,514 @@
+//! `oflow train-foresight` (stage I end to end: collect or open the dataset, build or check the
+//! latent cache, train) and `oflow foresight eval` (rollout error against copy-last and linear
+//! extrapolation on held-out episodes).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use burn::tensor::{Device, Tensor, TensorData};
+use clap::{Args, Subcommand};
+use oflow_data::{DatasetIdentity, LeRobotDataset, RgbImage};
+use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
+use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig, checkpoint};
+use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset, select_camera};
+use oflow_nn::noise::{Stream, rng_for};
+use oflow_trainer::stage1::{ForesightTrainConfig, RunOptions, TrainSettings};
+use serde::{Deserialize, Serialize};
+
+/// Simulator episodes to record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSource {
+    /// Task names (see `oflow sim tasks`).
+    pub tasks: Vec<String>,
+    /// Successful episodes per task.
+    pub episodes: usize,
+    /// First seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// Image side in pixels.
+    #[serde(default = "default_size")]
+    pub image_size: u32,
+}
+
+fn default_size() -> u32 {
+    112
+}
+
+/// `[data]`: where frames come from and where their latents go.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// An existing LeRobot dataset (relative paths: to the config file).
+    pub dataset: Option<PathBuf>,
+    /// Or simulator episodes, collected into `RUN/data` on first use.
+    pub sim: Option<SimSource>,
+    /// Latent cache folder (default `RUN/latents`).
+    pub cache: Option<PathBuf>,
+    /// Camera to encode when the dataset has several.
+    pub camera: Option<String>,
+    /// Cache precision.
+    #[serde(default)]
+    pub latent_dtype: LatentDtype,
+}
+
+/// A whole stage-I config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ForesightRunConfig {
+    /// Data source.
+    pub data: DataSection,
+    /// Encoder (`[encoder]` table).
+    pub encoder: EncoderSpec,
+    /// Architecture.
+    pub model: ForesightConfig,
+    /// Diffusion Forcing.
+    #[serde(default)]
+    pub objective: DiffusionForcing,
+    /// Rollout.
+    #[serde(default)]
+    pub rollout: RolloutConfig,
+    /// Optimization.
+    pub train: TrainSettings,
+}
+
+impl ForesightRunConfig {
+    /// Read a config file; relative paths become relative to its folder.
+    pub fn load(path: &Path) -> Result<Self> {
+        let mut config: Self = oflow_core::config::load_toml(path)?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        config.encoder.resolve_paths(base);
+        for p in [&mut config.data.dataset, &mut config.data.cache]
+            .into_iter()
+            .flatten()
+        {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        }
+        match (&config.data.dataset, &config.data.sim) {
+            (Some(_), None) | (None, Some(_)) => Ok(config),
+            _ => bail!(
+                "{}: [data] needs exactly one of `dataset = \"DIR\"` or `sim = {{ tasks = [...], episodes = N }}`",
+                path.display()
+            ),
+        }
+    }
+
+    fn stage(&self) -> ForesightTrainConfig {
+        ForesightTrainConfig {
+            model: self.model.clone(),
+            objective: self.objective,
+            rollout: self.rollout,
+            train: self.train.clone(),
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Stage-I config (configs/smoke.toml, configs/sim.toml, configs/paper.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Run folder (default: runs/<config name>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Continue the run in --run-dir from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+#[derive(Subcommand)]
+pub enum ForesightCommand {
+    /// Rollout error per horizon on a dataset, next to copy-last-frame and linear extrapolation.
+    Eval(EvalArgs),
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A foresight checkpoint (RUN/foresight.safetensors).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Held-out LeRobot dataset.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Use at most this many episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Redirect the DINOv2 weights folder recorded in the checkpoint.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// Rollout seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+/// Collect or open the dataset, then open (and check) or build the latent cache.
+fn prepare_cache(
+    config: &ForesightRunConfig,
+    run_dir: &Path,
+    encoder: &ImageEncoder,
+    device: &Device,
+) -> Result<LatentCache> {
+    let dataset_dir = match (&config.data.dataset, &config.data.sim) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(sim)) => {
+            let dir = run_dir.join("data");
+            if dir.exists() {
+                eprintln!("reusing the simulator dataset {}", dir.display());
+            } else {
+                let tasks = sim
+                    .tasks
+                    .iter()
+                    .map(|t| t.parse())
+                    .collect::<Result<Vec<oflow_sim::Task>, _>>()?;
+                let c = crate::sim_cmd::collect_dataset(
+                    &tasks,
+                    sim.episodes,
+                    sim.seed,
+                    sim.image_size,
+                    &dir,
+                    false,
+                )?;
+                eprintln!(
+                    "collected {} episodes ({} frames) into {}",
+                    c.episodes,
+                    c.frames,
+                    dir.display()
+                );
+            }
+            dir
+        }
+        (None, None) => unreachable!("checked when loading"),
+    };
+    let dataset = LeRobotDataset::open(&dataset_dir)?;
+    let cache_dir = config
+        .data
+        .cache
+        .clone()
+        .unwrap_or_else(|| run_dir.join("latents"));
+    if cache_dir.exists() {
+        let cache = LatentCache::open(&cache_dir)?;
+        cache.check_encoder(encoder.identity())?;
+        cache.check_dataset(&DatasetIdentity::of(&dataset)?)?;
+        eprintln!("reusing the latent cache {}", cache_dir.display());
+        return Ok(cache);
+    }
+    let options = EncodeOptions {
+        camera: config.data.camera.clone(),
+        dtype: config.data.latent_dtype,
+        ..Default::default()
+    };
+    let bar = crate::progress(dataset.num_frames() as u64, "encode");
+    encode_dataset(&dataset, encoder, device, &cache_dir, &options, |p| {
+        bar.set_position(p.frames_done as u64)
+    })?;
+    bar.finish_and_clear();
+    Ok(LatentCache::open(&cache_dir)?)
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let config = ForesightRunConfig::load(&args.config)?;
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+        let stem = args
+            .config
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        PathBuf::from("runs").join(stem)
+    });
+    if !args.resume && run_dir.join(oflow_trainer::stage1::STATE_FILE).exists() {
+        bail!(
+            "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
+            run_dir.display()
+        );
+    }
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let encoder = ImageEncoder::from_spec(&config.encoder, &device)?;
+    eprintln!("encoder: {}", encoder.identity().label);
+    let cache = prepare_cache(&config, &run_dir, &encoder, &device)?;
+    let resolved = toml::to_string_pretty(&config).context("serializing the resolved config")?;
+    if !args.resume {
+        oflow_core::artifact::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;
+    }
+    let stage = config.stage();
+    let bar = crate::progress(config.train.steps, "train");
+    let started = std::time::Instant::now();
+    let summary = oflow_trainer::train_foresight(
+        &stage,
+        serde_json::to_value(&config)?,
+        &cache,
+        &run_dir,
+        &device,
+        &RunOptions {
+            resume: args.resume,
+            stop_after: None,
+        },
+        |r| {
+            bar.set_position(r.step);
+            bar.set_message(format!("loss {:.4} lr {:.2e}", r.loss, r.lr));
+        },
+    )?;
+    bar.finish_and_clear();
+    let secs = started.elapsed().as_secs_f64();
+    let tubes = (config.train.batch_size * config.train.accumulation) as f64 * summary.steps as f64;
+    let frames = tubes * config.train.tube_frames as f64;
+    let tokens = frames * config.model.tokens_per_frame() as f64;
+    eprintln!(
+        "trained {} steps in {secs:.1} s ({:.0} frames/s, {:.0} tokens/s), final loss {:.4}; wrote {}",
+        summary.steps,
+        frames / secs,
+        tokens / secs,
+        summary.final_loss,
+        summary.checkpoint.display()
+    );
+    crate::plot::loss_curve(&run_dir.join("metrics.jsonl"), &run_dir.join("loss.png"))?;
+    Ok(())
+}
+
+/// Encode every frame of episode `position` and standardize: `[T, L·C]`.
+fn episode_latents(
+    dataset: &LeRobotDataset,
+    position: usize,
+    camera: &str,
+    encoder: &ImageEncoder,
+    device: &Device,
+    mean: &[f32],
+    std: &[f32],
+) -> Result<Vec<Vec<f32>>> {
+    let episode = dataset.read_episode(position)?;
+    let mut frames = Vec::with_capacity(episode.length);
+    for start in (0..episode.length).step_by(16) {
+        let end = (start + 16).min(episode.length);
+        let images: Vec<RgbImage> = (start..end)
+            .map(|f| episode.image(camera, f))
+            .collect::<Result<_, _>>()?;
+        let refs: Vec<RgbRef<'_>> = images
+            .iter()
+            .map(|im| RgbRef {
+                width: im.width,
+                height: im.height,
+                data: &im.rgb,
+            })
+            .collect();
+        let values: Vec<f32> = encoder
+            .encode(&refs, device)?
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| anyhow!("{e:?}"))?;
+        let per_frame = values.len() / (end - start);
+        for frame in values.chunks_exact(per_frame) {
+            let c = mean.len();
+            let mut f = frame.to_vec();
+            for token in f.chunks_exact_mut(c) {
+                for ((v, m), s) in token.iter_mut().zip(mean).zip(std) {
+                    *v = (*v - m) / s.max(oflow_trainer::tubes::MIN_STD);
+                }
+            }
+            frames.push(f);
+        }
+    }
+    Ok(frames)
+}
+
+#[derive(Default, Clone)]
+struct Errors {
+    sq: Vec<f64>,
+    cos: Vec<f64>,
+    count: Vec<f64>,
+    token_count: Vec<f64>,
+}
+
+impl Errors {
+    fn new(m: usize) -> Self {
+        Self {
+            sq: vec![0.0; m],
+            cos: vec![0.0; m],
+            count: vec![0.0; m],
+            token_count: vec![0.0; m],
+        }
+    }
+
+    fn add(&mut self, m: usize, pred: &[f32], truth: &[f32], c: usize) {
+        for (p, t) in pred.chunks_exact(c).zip(truth.chunks_exact(c)) {
+            let mut dot = 0.0f64;
+            let (mut np, mut nt) = (0.0f64, 0.0f64);
+            for (a, b) in p.iter().zip(t) {
+                let (a, b) = (*a as f64, *b as f64);
+                self.sq[m] += (a - b) * (a - b);
+                dot += a * b;
+                np += a * a;
+                nt += b * b;
+            }
+            self.cos[m] += dot / (np.sqrt() * nt.sqrt()).max(1e-12);
+            self.token_count[m] += 1.0;
+        }
+        self.count[m] += pred.len() as f64;
+    }
+
+    fn mse(&self) -> Vec<f64> {
+        self.sq
+            .iter()
+            .zip(&self.count)
+            .map(|(s, n)| s / n.max(1.0))
+            .collect()
+    }
+
+    fn cosine(&self) -> Vec<f64> {
+        self.cos
+            .iter()
+            .zip(&self.token_count)
+            .map(|(s, n)| s / n.max(1.0))
+            .collect()
+    }
+}
+
+pub fn run(cmd: ForesightCommand) -> Result<()> {
+    let ForesightCommand::Eval(args) = cmd;
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let (model, metadata) = checkpoint::load(&args.checkpoint, &device)?;
+    let config: serde_json::Value = serde_json::from_str(&metadata[checkpoint::KEY_CONFIG])?;
+    let field = |key: &str| {
+        config
+            .get(key)
+            .cloned()
+            .ok_or_else(|| anyhow!("{}: oflow.config has no '{key}'", args.checkpoint.display()))
+    };
+    let rollout: RolloutConfig = serde_json::from_value(field("rollout")?)?;
+    let train: TrainSettings = serde_json::from_value(field("train")?)?;
+    let mut spec: EncoderSpec = serde_json::from_value(field("encoder")?)?;
+    if let (Some(dir), EncoderSpec::Dinov2 { weights, .. }) = (&args.encoder_weights, &mut spec) {
+        *weights = dir.clone();
+    }
+    let encoder = ImageEncoder::from_spec(&spec, &device)?;
+    let recorded = metadata
+        .get("oflow.encoder_digest")
+        .cloned()
+        .unwrap_or_default();
+    if encoder.identity().digest() != recorded {
+        bail!(
+            "{}: trained on latents of encoder {}, but the config's encoder now gives {} ({}): pass --encoder-weights with the original weights",
+            args.checkpoint.display(),
+            &recorded[..recorded.len().min(12)],
+            &encoder.identity().digest()[..12],
+            encoder.identity().label
+        );
+    }
+    let norm: BTreeMap<String, serde_json::Value> =
+        serde_json::from_str(&metadata["oflow.normalization"])?;
+    let mean: Vec<f32> = serde_json::from_value(norm["mean"].clone())?;
+    let std: Vec<f32> = serde_json::from_value(norm["std"].clone())?;
+
+    let dataset = LeRobotDataset::open(&args.dataset)?;
+    let camera = select_camera(&dataset, None)?;
+    let (stride, horizon) = (train.stride, rollout.frames);
+    let l = model.config().tokens_per_frame();
+    let c = model.config().latent_dim;
+    let episodes = args
+        .episodes
+        .unwrap_or(dataset.num_episodes())
+        .min(dataset.num_episodes());
+    let (mut model_err, mut copy_err, mut linear_err) = (
+        Errors::new(horizon),
+        Errors::new(horizon),
+        Errors::new(horizon),
+    );
+    let mut starts_total = 0;
+    let bar = crate::progress(episodes as u64, "eval");
+    for position in 0..episodes {
+        let z = episode_latents(&dataset, position, &camera, &encoder, &device, &mean, &std)?;
+        // Starts leave one stride of history (for linear extrapolation) and M strides of future.
+        let starts: Vec<usize> = (stride..z.len().saturating_sub(horizon * stride))
+            .step_by(stride)
+            .collect();
+        bar.inc(1);
+        if starts.is_empty() {
+            continue;
+        }
+        starts_total += starts.len();
+        let history: Vec<f32> = starts.iter().flat_map(|s| z[*s].iter().copied()).collect();
+        let history =
+            Tensor::<4>::from_data(TensorData::new(history, [starts.len(), 1, l, c]), &device);
+        let mut rng = rng_for(args.seed, position as u64, Stream::Sampling);
+        let predicted: Vec<f32> = model
+            .rollout(history, &rollout, &mut rng)?
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| anyhow!("{e:?}"))?;
+        for (i, &s) in starts.iter().enumerate() {
+            for m in 0..horizon {
+                let truth = &z[s + (m + 1) * stride];
+                let at = (i * horizon + m) * l * c;
+                model_err.add(m, &predicted[at..at + l * c], truth, c);
+                copy_err.add(m, &z[s], truth, c);
+                let linear: Vec<f32> = z[s]
+                    .iter()
+                    .zip(&z[s - stride])
+                    .map(|(a, b)| a + (m + 1) as f32 * (a - b))
+                    .collect();
+                linear_err.add(m, &linear, truth, c);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    if starts_total == 0 {
+        bail!(
+            "{}: no episode among the first {episodes} has the {} frames an evaluation start needs (1 + {horizon} strides of {stride} after a history stride)",
+            args.dataset.display(),
+            (horizon + 1) * stride + 1
+        );
+    }
+    let report = serde_json::json!({
+        "checkpoint": args.checkpoint,
+        "dataset": args.dataset,
+        "encoder": encoder.identity().label,
+        "episodes": episodes,
+        "starts": starts_total,
+        "stride": stride,
+        "rollout": rollout,
+        "space": "standardized latents (checkpoint normalization)",
+        "model_mse": model_err.mse(),
+        "copy_last_mse": copy_err.mse(),
+        "linear_mse": linear_err.mse(),
+        "model_cos": model_err.cosine(),
+        "copy_last_cos": copy_err.cosine(),
+        "linear_cos": linear_err.cosine(),
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        eprintln!(
+            "{} starts over {episodes} episodes of {}, encoder {}",
+            starts_total,
+            args.dataset.display(),
+            encoder.identity().label
+        );
+        eprintln!("  m   model MSE   copy-last   linear      model cos  copy cos  linear cos");
+        let (a, b, cc) = (model_err.mse(), copy_err.mse(), linear_err.mse());
+        let (x, y, w) = (model_err.cosine(), copy_err.cosine(), linear_err.cosine());
+        for m in 0..horizon {
+            eprintln!(
+                "  {}   {:<10.4}  {:<10.4}  {:<10.4}  {:<9.4}  {:<8.4}  {:.4}",
+                m + 1,
+                a[m],
+                b[m],
+                cc[m],
+                x[m],
+                y[m],
+                w[m]
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,269 @@
+//! Line plots for training curves: axes, tick labels, a title and a legend drawn with an 8×8
+//! bitmap font, optional log-scale y axis. Enough for a loss curve a person can read; not a
+//! general plotting library.
+
+use font8x8::UnicodeFonts;
+
+use crate::Image;
+
+/// One named curve.
+#[derive(Debug, Clone)]
+pub struct Series {
+    /// Legend text.
+    pub name: String,
+    /// Line color.
+    pub color: [u8; 3],
+    /// `(x, y)` points in drawing order.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// A plot description.
+#[derive(Debug, Clone)]
+pub struct LinePlot {
+    /// Title above the axes.
+    pub title: String,
+    /// Label under the x axis.
+    pub x_label: String,
+    /// Label of the y axis (drawn above it).
+    pub y_label: String,
+    /// Logarithmic y axis (non-positive values are dropped).
+    pub log_y: bool,
+    /// The curves.
+    pub series: Vec<Series>,
+}
+
+const INK: [u8; 3] = [40, 40, 40];
+const GRID: [u8; 3] = [225, 225, 225];
+
+/// Draw `text` with its top-left corner at (x, y), each font pixel `scale`² screen pixels.
+pub fn draw_text(image: &mut Image, x: usize, y: usize, text: &str, color: [u8; 3], scale: usize) {
+    for (i, ch) in text.chars().enumerate() {
+        let Some(glyph) = font8x8::BASIC_FONTS.get(ch) else {
+            continue;
+        };
+        for (row, bits) in glyph.iter().enumerate() {
+            for col in 0..8 {
+                if bits & (1 << col) != 0 {
+                    for dy in 0..scale {
+                        for dx in 0..scale {
+                            put(
+                                image,
+                                x + (i * 8 + col) * scale + dx,
+                                y + row * scale + dy,
+                                color,
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn put(image: &mut Image, x: usize, y: usize, color: [u8; 3]) {
+    if x < image.width && y < image.height {
+        let p = (y * image.width + x) * 3;
+        image.rgb[p..p + 3].copy_from_slice(&color);
+    }
+}
+
+fn line(image: &mut Image, (x0, y0): (f64, f64), (x1, y1): (f64, f64), color: [u8; 3]) {
+    let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
+    for k in 0..=steps {
+        let t = k as f64 / steps as f64;
+        let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
+        if x >= 0.0 && y >= 0.0 {
+            put(image, x.round() as usize, y.round() as usize, color);
+        }
+    }
+}
+
+/// Short tick label: 3 significant digits, exponent form for very small or large values.
+pub fn tick_label(v: f64) -> String {
+    let a = v.abs();
+    if a != 0.0 && !(1e-2..1e4).contains(&a) {
+        format!("{v:.1e}")
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else if a >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
+}
+
+impl LinePlot {
+    /// Render to a `width × height` image (white background).
+    pub fn render(&self, width: usize, height: usize) -> Image {
+        let mut image = Image::filled(width, height, [255, 255, 255]);
+        let (left, right, top, bottom) = (80usize, 20usize, 40usize, 50usize);
+        let (pw, ph) = (
+            width.saturating_sub(left + right).max(1),
+            height.saturating_sub(top + bottom).max(1),
+        );
+        let ty = |y: f64| if self.log_y { y.log10() } else { y };
+        let points: Vec<(f64, f64)> = self
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().copied())
+            .filter(|(x, y)| x.is_finite() && y.is_finite() && (!self.log_y || *y > 0.0))
+            .collect();
+        draw_text(&mut image, left, 12, &self.title, INK, 2);
+        if points.is_empty() {
+            draw_text(&mut image, left, top + ph / 2, "no data", INK, 1);
+            return image;
+        }
+        let (mut x0, mut x1) = points
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (mut y0, mut y1) = points.iter().fold((f64::MAX, f64::MIN), |(a, b), p| {
+            (a.min(ty(p.1)), b.max(ty(p.1)))
+        });
+        if x1 <= x0 {
+            x1 = x0 + 1.0;
+        }
+        if y1 <= y0 {
+            y0 -= 0.5;
+            y1 += 0.5;
+        }
+        let pad = (y1 - y0) * 0.05;
+        (y0, y1) = (y0 - pad, y1 + pad);
+        x0 = x0.min(x1);
+        let sx = |x: f64| left as f64 + (x - x0) / (x1 - x0) * pw as f64;
+        let sy = |y: f64| top as f64 + (1.0 - (ty(y) - y0) / (y1 - y0)) * ph as f64;
+        // Grid and tick labels: 5 horizontal, 5 vertical.
+        for k in 0..=4 {
+            let fy = y0 + (y1 - y0) * k as f64 / 4.0;
+            let py = top as f64 + (1.0 - k as f64 / 4.0) * ph as f64;
+            line(
+                &mut image,
+                (left as f64, py),
+                ((left + pw) as f64, py),
+                GRID,
+            );
+            let value = if self.log_y { 10f64.powf(fy) } else { fy };
+            let label = tick_label(value);
+            draw_text(
+                &mut image,
+                left.saturating_sub(8 * label.len() + 6),
+                py as usize - 4,
+                &label,
+                INK,
+                1,
+            );
+            let fx = x0 + (x1 - x0) * k as f64 / 4.0;
+            let px = left as f64 + k as f64 / 4.0 * pw as f64;
+            line(&mut image, (px, top as f64), (px, (top + ph) as f64), GRID);
+            let label = tick_label(fx);
+            draw_text(
+                &mut image,
+                (px as usize).saturating_sub(4 * label.len()),
+                top + ph + 6,
+                &label,
+                INK,
+                1,
+            );
+        }
+        line(
+            &mut image,
+            (left as f64, top as f64),
+            (left as f64, (top + ph) as f64),
+            INK,
+        );
+        line(
+            &mut image,
+            (left as f64, (top + ph) as f64),
+            ((left + pw) as f64, (top + ph) as f64),
+            INK,
+        );
+        for s in &self.series {
+            let pts: Vec<(f64, f64)> = s
+                .points
+                .iter()
+                .copied()
+                .filter(|(x, y)| x.is_finite() && y.is_finite() && (!self.log_y || *y > 0.0))
+                .collect();
+            for w in pts.windows(2) {
+                line(
+                    &mut image,
+                    (sx(w[0].0), sy(w[0].1)),
+                    (sx(w[1].0), sy(w[1].1)),
+                    s.color,
+                );
+            }
+            if pts.len() == 1 {
+                put(
+                    &mut image,
+                    sx(pts[0].0) as usize,
+                    sy(pts[0].1) as usize,
+                    s.color,
+                );
+            }
+        }
+        let x_label = &self.x_label;
+        draw_text(
+            &mut image,
+            left + pw / 2 - 4 * x_label.len().min(pw / 8),
+            height - 18,
+            x_label,
+            INK,
+            1,
+        );
+        let y_label = if self.log_y {
+            format!("{} (log)", self.y_label)
+        } else {
+            self.y_label.clone()
+        };
+        draw_text(&mut image, 4, top.saturating_sub(14), &y_label, INK, 1);
+        // Legend, top right.
+        for (i, s) in self.series.iter().enumerate() {
+            let y = top + 8 + i * 12;
+            let x = (left + pw).saturating_sub(8 * s.name.len() + 24);
+            line(
+                &mut image,
+                (x as f64, y as f64 + 3.0),
+                (x as f64 + 14.0, y as f64 + 3.0),
+                s.color,
+            );
+            draw_text(&mut image, x + 18, y, &s.name, INK, 1);
+        }
+        image
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curves_and_text_land_on_the_canvas() {
+        let plot = LinePlot {
+            title: "loss".into(),
+            x_label: "step".into(),
+            y_label: "loss".into(),
+            log_y: true,
+            series: vec![Series {
+                name: "train".into(),
+                color: [200, 0, 0],
+                points: (1..100).map(|i| (i as f64, 1.0 / i as f64)).collect(),
+            }],
+        };
+        let image = plot.render(400, 300);
+        let red = image
+            .rgb
+            .chunks_exact(3)
+            .filter(|p| *p == [200, 0, 0])
+            .count();
+        let ink = image.rgb.chunks_exact(3).filter(|p| *p == INK).count();
+        assert!(red > 300, "the curve is drawn ({red} px)");
+        assert!(ink > 500, "axes and labels are drawn ({ink} px)");
+        assert_eq!(tick_label(0.000123), "1.2e-4");
+        assert_eq!(tick_label(12.345), "12.35");
+        // Empty input still renders a readable image.
+        let empty = LinePlot {
+            series: vec![],
+            ..plot
+        };
+        assert_eq!(empty.render(200, 100).width, 200);
+    }
+}

@@ -1,0 +1,43 @@
+//! Every committed stage-I config parses into the library types, and the paper config is the
+//! paper's model.
+
+use burn::module::Module;
+use burn::tensor::Device;
+use oflow_foresight::ForesightConfig;
+use oflow_trainer::TrainSettings;
+
+fn section<T: serde::de::DeserializeOwned>(file: &str, key: &str) -> T {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../configs")
+        .join(file);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let value: toml::Value = toml::from_str(&text).unwrap_or_else(|e| panic!("{file}: {e}"));
+    value[key]
+        .clone()
+        .try_into()
+        .unwrap_or_else(|e| panic!("{file} [{key}]: {e}"))
+}
+
+#[test]
+fn stage1_configs_parse_and_validate() {
+    for file in ["smoke.toml", "sim.toml", "paper.toml"] {
+        let model: ForesightConfig = section(file, "model");
+        model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
+        let train: TrainSettings = section(file, "train");
+        assert!(train.steps > 0 && train.tube_frames >= 2, "{file}");
+    }
+}
+
+#[test]
+fn paper_config_is_the_paper_model() {
+    let model: ForesightConfig = section("paper.toml", "model");
+    assert_eq!(model, ForesightConfig::paper());
+    let params = model.init(&Device::flex()).unwrap().num_params();
+    // 130.7 M (FAR-B's size); the paper rounds its foresight model to "about 0.2B".
+    assert_eq!(params, 130_692_096, "{params}");
+    let train: TrainSettings = section("paper.toml", "train");
+    assert_eq!(
+        (train.tube_frames, train.lr, train.weight_decay, train.steps),
+        (10, 1e-4, 0.0, 100_000)
+    );
+}

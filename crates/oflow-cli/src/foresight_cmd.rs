@@ -8,12 +8,15 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Subcommand};
-use oflow_data::{DatasetIdentity, LeRobotDataset, RgbImage};
-use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
+use oflow_data::{DatasetIdentity, LeRobotDataset};
+use oflow_encoder::{EncoderSpec, ImageEncoder};
 use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig, checkpoint};
-use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset, select_camera};
+use oflow_latents::{
+    EncodeOptions, LatentCache, LatentDtype, encode_dataset, frame_pixels, select_camera,
+};
 use oflow_nn::noise::{Stream, rng_for};
 use oflow_trainer::stage1::{ForesightTrainConfig, RunOptions, TrainSettings};
+use oflow_trainer::tubes::standardize;
 use serde::{Deserialize, Serialize};
 
 /// Simulator episodes to record.
@@ -111,7 +114,7 @@ pub struct TrainArgs {
     /// Stage-I config (configs/smoke.toml, configs/sim.toml, configs/paper.toml).
     #[arg(long)]
     config: PathBuf,
-    /// Run folder (default: runs/<config name>).
+    /// Run folder (default: `runs/<config name>`).
     #[arg(long)]
     run_dir: Option<PathBuf>,
     /// Continue the run in --run-dir from its last checkpoint.
@@ -291,31 +294,16 @@ fn episode_latents(
     let mut frames = Vec::with_capacity(episode.length);
     for start in (0..episode.length).step_by(16) {
         let end = (start + 16).min(episode.length);
-        let images: Vec<RgbImage> = (start..end)
-            .map(|f| episode.image(camera, f))
-            .collect::<Result<_, _>>()?;
-        let refs: Vec<RgbRef<'_>> = images
-            .iter()
-            .map(|im| RgbRef {
-                width: im.width,
-                height: im.height,
-                data: &im.rgb,
-            })
-            .collect();
+        let pixels = frame_pixels(&episode, camera, start..end, encoder, device)?;
         let values: Vec<f32> = encoder
-            .encode(&refs, device)?
+            .patch_tokens(pixels)?
             .into_data()
             .try_to_vec()
             .map_err(|e| anyhow!("{e:?}"))?;
         let per_frame = values.len() / (end - start);
         for frame in values.chunks_exact(per_frame) {
-            let c = mean.len();
             let mut f = frame.to_vec();
-            for token in f.chunks_exact_mut(c) {
-                for ((v, m), s) in token.iter_mut().zip(mean).zip(std) {
-                    *v = (*v - m) / s.max(oflow_trainer::tubes::MIN_STD);
-                }
-            }
+            standardize(&mut f, mean, std);
             frames.push(f);
         }
     }

@@ -7,13 +7,13 @@
 //! untrained model predicts zero velocity and every block starts as the identity.
 
 use burn::module::Module;
-use burn::nn::{Initializer, Linear, LinearConfig};
+use burn::nn::Linear;
 use burn::tensor::activation::{gelu_approximate, silu};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use oflow_nn::TIME_SCALE;
 use oflow_nn::attention::{Attention, AttentionConfig, AttentionMask, KeyValue};
 use oflow_nn::embedding::{SinusoidalConfig, TimestepEmbedder, TimestepEmbedderConfig};
-use oflow_nn::init::{xavier_linear, zero_linear};
+use oflow_nn::init::SeededInit;
 use oflow_nn::norm::{layer_norm, modulate};
 use oflow_nn::rope::{RopeConfig, video_positions};
 use serde::{Deserialize, Serialize};
@@ -116,52 +116,48 @@ impl ForesightConfig {
         Ok(())
     }
 
-    /// Build the model: xavier-uniform linears with zero biases, adaLN and output zeroed.
+    /// Build the model from seed 0 (see [`init_seeded`](Self::init_seeded)).
     pub fn init(&self, device: &Device) -> Result<Foresight, ForesightError> {
+        self.init_seeded(0, device)
+    }
+
+    /// Build the model: xavier-uniform linears with zero biases, the timestep MLP `N(0, 0.02²)`,
+    /// adaLN and output projections zeroed (DiT's init). Every value derives from `seed`, so
+    /// the same seed gives the same model on any thread or backend.
+    pub fn init_seeded(&self, seed: u64, device: &Device) -> Result<Foresight, ForesightError> {
         self.validate()?;
         let d = self.hidden;
-        let xavier = |i: usize, o: usize| xavier_linear(i, o, device);
-        let zero = |i: usize, o: usize| zero_linear(i, o, device);
+        let mut init = SeededInit::new(seed);
         let mlp_width = (d as f64 * self.mlp_ratio).round() as usize;
+        let x_embedder = init.xavier_linear(self.latent_dim, d, device);
+        let t_embedder = TimestepEmbedderConfig {
+            sinusoidal: SinusoidalConfig::dit(self.freq_dim),
+            dim: d,
+        }
+        .init(&mut init, device);
         let blocks = (0..self.layers)
             .map(|_| DitBlock {
-                ada_ln_modulation: zero(d, 6 * d),
+                ada_ln_modulation: init.zero_linear(d, 6 * d, device),
                 attn: AttentionConfig {
                     dim: d,
                     heads: self.heads,
                     qk_norm: true,
                     eps: self.eps,
                 }
-                .init(device),
+                .init(&mut init, device),
                 mlp: Mlp {
-                    fc1: xavier(d, mlp_width),
-                    fc2: xavier(mlp_width, d),
+                    fc1: init.xavier_linear(d, mlp_width, device),
+                    fc2: init.xavier_linear(mlp_width, d, device),
                 },
             })
             .collect();
-        // DiT initializes the timestep MLP with N(0, 0.02).
-        let normal = Initializer::Normal {
-            mean: 0.0,
-            std: 0.02,
-        };
-        let mut t_embedder = TimestepEmbedderConfig {
-            sinusoidal: SinusoidalConfig::dit(self.freq_dim),
-            dim: d,
-        }
-        .init(device);
-        t_embedder.linear_1 = LinearConfig::new(self.freq_dim, d)
-            .with_initializer(normal.clone())
-            .init(device);
-        t_embedder.linear_2 = LinearConfig::new(d, d)
-            .with_initializer(normal)
-            .init(device);
         Ok(Foresight {
-            x_embedder: xavier(self.latent_dim, d),
+            x_embedder,
             t_embedder,
             blocks,
             final_layer: FinalLayer {
-                ada_ln_modulation: zero(d, 2 * d),
-                linear: zero(d, self.latent_dim),
+                ada_ln_modulation: init.zero_linear(d, 2 * d, device),
+                linear: init.zero_linear(d, self.latent_dim, device),
             },
             config: self.clone(),
         })

@@ -24,8 +24,7 @@ fn tiny() -> ForesightConfig {
 
 /// Replace the zero-initialized layers by random ones, so outputs depend on the inputs.
 fn trained_like(config: &ForesightConfig, device: &Device) -> Foresight {
-    device.seed(11);
-    let mut model = config.init(device).unwrap();
+    let mut model = config.init_seeded(11, device).unwrap();
     let d = config.hidden;
     for block in &mut model.blocks {
         block.ada_ln_modulation = LinearConfig::new(d, 6 * d).init(device);

@@ -5,11 +5,12 @@
 //! so an interrupted or failed run leaves any earlier cache untouched.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::Path;
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use oflow_core::artifact::{StagedDir, write_atomic};
-use oflow_data::{DatasetIdentity, LeRobotDataset, RgbImage};
+use oflow_data::{DatasetIdentity, Episode, LeRobotDataset, RgbImage};
 use oflow_encoder::{ImageEncoder, RgbRef};
 
 use crate::LatentError;
@@ -123,6 +124,35 @@ impl ChannelMoments {
     }
 }
 
+/// Decode frames `frames` of camera `camera` and preprocess them for `encoder`:
+/// `[frames.len(), 3, H, W]`. Errors name the episode, the frames and the camera.
+pub fn frame_pixels(
+    episode: &Episode,
+    camera: &str,
+    frames: Range<usize>,
+    encoder: &ImageEncoder,
+    device: &Device,
+) -> Result<Tensor<4>, LatentError> {
+    let images: Vec<RgbImage> = frames
+        .clone()
+        .map(|f| episode.image(camera, f))
+        .collect::<Result<_, _>>()?;
+    let refs: Vec<RgbRef<'_>> = images
+        .iter()
+        .map(|im| RgbRef {
+            width: im.width,
+            height: im.height,
+            data: &im.rgb,
+        })
+        .collect();
+    encoder.pixels(&refs, device).map_err(|e| {
+        LatentError::Input(format!(
+            "episode {}, frames {}..{} of '{camera}': {e}",
+            episode.index, frames.start, frames.end
+        ))
+    })
+}
+
 /// Encode camera frames of every episode of `dataset` into a new cache folder `out`.
 pub fn encode_dataset(
     dataset: &LeRobotDataset,
@@ -171,24 +201,13 @@ pub fn encode_dataset(
         let mut writer: Option<ShardWriter> = None;
         for start in (0..episode.length).step_by(options.batch) {
             let end = (start + options.batch).min(episode.length);
-            let images: Vec<RgbImage> = (start..end)
-                .map(|f| episode.image(&camera, f))
-                .collect::<Result<_, _>>()?;
-            let refs: Vec<RgbRef<'_>> = images
-                .iter()
-                .map(|im| RgbRef {
-                    width: im.width,
-                    height: im.height,
-                    data: &im.rgb,
-                })
-                .collect();
+            let pixels = frame_pixels(&episode, &camera, start..end, encoder, device)?;
             let at_frames = |e: oflow_encoder::EncoderError| {
                 LatentError::Input(format!(
                     "episode {}, frames {start}..{end} of '{camera}': {e}",
                     episode.index
                 ))
             };
-            let pixels = encoder.pixels(&refs, device).map_err(at_frames)?;
             let [_, _, h, w] = pixels.dims();
             let patch = encoder.patch_size();
             let this_grid = [h / patch, w / patch];

@@ -58,7 +58,7 @@ mod shard;
 
 use std::path::PathBuf;
 
-pub use build::{EncodeOptions, EncodeProgress, encode_dataset, select_camera};
+pub use build::{EncodeOptions, EncodeProgress, encode_dataset, frame_pixels, select_camera};
 pub use cache::{
     CACHE_KIND, CacheManifest, CachedEpisode, EpisodeLatents, FORMAT_VERSION, LATENTS_TENSOR,
     LatentCache, MANIFEST_FILE,

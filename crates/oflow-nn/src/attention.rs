@@ -8,7 +8,7 @@ use burn::tensor::activation::softmax;
 use burn::tensor::{Bool, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::init::xavier_linear;
+use crate::init::SeededInit;
 use crate::rope::RopeTables;
 
 /// Value added to the scores of forbidden pairs. Finite so a fully masked row cannot produce
@@ -95,20 +95,19 @@ impl KeyValue {
 }
 
 impl AttentionConfig {
-    /// Build with xavier-uniform projections and zero biases (DiT's init).
-    pub fn init(&self, device: &Device) -> Attention {
+    /// Build with xavier-uniform projections and zero biases (DiT's init), drawn from `init`.
+    pub fn init(&self, init: &mut SeededInit, device: &Device) -> Attention {
         assert!(self.dim.is_multiple_of(self.heads), "heads must divide dim");
         let hd = self.dim / self.heads;
-        let linear = |out: usize| xavier_linear(self.dim, out, device);
         let norm = || {
             self.qk_norm
                 .then(|| RmsNormConfig::new(hd).with_epsilon(self.eps).init(device))
         };
         Attention {
-            qkv: linear(3 * self.dim),
+            qkv: init.xavier_linear(self.dim, 3 * self.dim, device),
             q_norm: norm(),
             k_norm: norm(),
-            proj: linear(self.dim),
+            proj: init.xavier_linear(self.dim, self.dim, device),
             heads: self.heads,
         }
     }
@@ -201,7 +200,7 @@ mod tests {
     #[test]
     fn boolean_and_additive_masks_agree_and_block_exactly() {
         let device = Device::flex();
-        let attn = config().init(&device);
+        let attn = config().init(&mut SeededInit::new(0), &device);
         let x = Tensor::<3>::random([2, 4, 16], Distribution::Normal(0.0, 1.0), &device);
         // Causal over 4 tokens.
         let allowed: Vec<bool> = (0..16).map(|i| i % 4 <= i / 4).collect();
@@ -225,7 +224,7 @@ mod tests {
     #[test]
     fn cached_keys_give_the_same_output_as_one_pass() {
         let device = Device::flex();
-        let attn = config().init(&device);
+        let attn = config().init(&mut SeededInit::new(0), &device);
         let x = Tensor::<3>::random([1, 6, 16], Distribution::Normal(0.0, 1.0), &device);
         // Tokens 0..4 then 4..6, the second block attending to everything before it.
         let (full, _) = attn.forward(x.clone(), None, None, None);

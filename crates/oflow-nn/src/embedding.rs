@@ -5,10 +5,12 @@
 //! Both are [`SinusoidalConfig`] settings.
 
 use burn::module::Module;
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::Linear;
 use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
+
+use crate::init::SeededInit;
 
 /// Sinusoidal feature settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -82,11 +84,11 @@ pub struct TimestepEmbedder {
 }
 
 impl TimestepEmbedderConfig {
-    /// Build with burn's default (Kaiming-uniform) init.
-    pub fn init(&self, device: &Device) -> TimestepEmbedder {
+    /// Build with DiT's init: weights `N(0, 0.02²)`, zero biases, drawn from `init`.
+    pub fn init(&self, init: &mut SeededInit, device: &Device) -> TimestepEmbedder {
         TimestepEmbedder {
-            linear_1: LinearConfig::new(self.sinusoidal.dim, self.dim).init(device),
-            linear_2: LinearConfig::new(self.dim, self.dim).init(device),
+            linear_1: init.normal_linear(self.sinusoidal.dim, self.dim, 0.02, device),
+            linear_2: init.normal_linear(self.dim, self.dim, 0.02, device),
             sinusoidal: self.sinusoidal,
         }
     }
@@ -142,7 +144,7 @@ mod tests {
             sinusoidal: SinusoidalConfig::dit(16),
             dim: 8,
         }
-        .init(&device);
+        .init(&mut SeededInit::new(0), &device);
         assert_eq!(e.forward(&[0.0, 250.0, 1000.0], &device).dims(), [3, 8]);
     }
 }

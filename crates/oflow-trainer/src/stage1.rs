@@ -443,8 +443,7 @@ pub fn train_foresight(
                 dir.display()
             )));
         }
-        train_device.seed(t.seed);
-        let model = stable_param_ids(config.model.init(&train_device)?);
+        let model = stable_param_ids(config.model.init_seeded(t.seed, &train_device)?);
         let _ = std::fs::remove_file(&metrics_path);
         (model, optimizer(t), 0)
     };

@@ -11,6 +11,15 @@ use crate::TrainError;
 /// Smallest standard deviation used for standardization (constant channels stay finite).
 pub const MIN_STD: f32 = 1e-6;
 
+/// Standardize raw latents in place (`[.., C]` row-major): `(x − mean) / max(std, MIN_STD)`.
+pub fn standardize(values: &mut [f32], mean: &[f32], std: &[f32]) {
+    for token in values.chunks_exact_mut(mean.len()) {
+        for ((v, m), s) in token.iter_mut().zip(mean).zip(std) {
+            *v = (*v - m) / s.max(MIN_STD);
+        }
+    }
+}
+
 /// Samples tubes `[B, F, L, C]` from a cache.
 #[derive(Debug, Clone)]
 pub struct TubeSampler {
@@ -20,7 +29,7 @@ pub struct TubeSampler {
     frames: usize,
     stride: usize,
     mean: Vec<f32>,
-    inv_std: Vec<f32>,
+    std: Vec<f32>,
 }
 
 impl TubeSampler {
@@ -60,10 +69,9 @@ impl TubeSampler {
                 chosen.len()
             )));
         }
-        let inv_std = m.channel_std.iter().map(|s| 1.0 / s.max(MIN_STD)).collect();
         Ok(Self {
             mean: m.channel_mean.clone(),
-            inv_std,
+            std: m.channel_std.iter().map(|s| s.max(MIN_STD)).collect(),
             cache,
             starts,
             frames,
@@ -83,27 +91,14 @@ impl TubeSampler {
 
     /// Per-channel mean and standard deviation used for standardization.
     pub fn normalization(&self) -> (Vec<f32>, Vec<f32>) {
-        (
-            self.mean.clone(),
-            self.inv_std.iter().map(|s| 1.0 / s).collect(),
-        )
-    }
-
-    /// Standardize raw latents in place (`[.., C]` row-major).
-    pub fn standardize(&self, values: &mut [f32]) {
-        let c = self.mean.len();
-        for token in values.chunks_exact_mut(c) {
-            for ((v, m), s) in token.iter_mut().zip(&self.mean).zip(&self.inv_std) {
-                *v = (*v - m) * s;
-            }
-        }
+        (self.mean.clone(), self.std.clone())
     }
 
     /// One standardized tube starting at `(episode, first)`: `[F, L·C]` values.
     pub fn tube(&self, episode: usize, first: usize) -> Result<Vec<f32>, LatentError> {
         let frames: Vec<usize> = (0..self.frames).map(|k| first + k * self.stride).collect();
         let mut values = self.cache.episode(episode)?.frames(&frames)?;
-        self.standardize(&mut values);
+        standardize(&mut values, &self.mean, &self.std);
         Ok(values)
     }
 

@@ -539,6 +539,42 @@ fn train_foresight_then_evaluate_against_baselines() {
     }
     assert!(report["starts"].as_u64().unwrap() > 0);
 
+    // The figure: 3 rows (frames, PCA of truth, PCA of prediction) of M + 1 = 3 panels.
+    let figure = dir.path().join("viz.png");
+    let out = oflow(&[
+        "foresight",
+        "viz",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--dataset",
+        run_dir.join("data").to_str().unwrap(),
+        "--out",
+        figure.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let image = oflow_data::decode_png(&std::fs::read(&figure).unwrap()).unwrap();
+    assert_eq!(
+        (image.width, image.height),
+        (4 + 3 * (56 + 4), 4 + 3 * (56 + 4))
+    );
+    let err = err_line(&[
+        "foresight",
+        "viz",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--dataset",
+        run_dir.join("data").to_str().unwrap(),
+        "--start",
+        "1000",
+        "--out",
+        figure.to_str().unwrap(),
+    ]);
+    assert!(err.contains("--start"), "{err}");
+
     // Bad checkpoints and configs fail with one line naming the file.
     let bytes = std::fs::read(&checkpoint).unwrap();
     let truncated = dir.path().join("cut.safetensors");

@@ -129,6 +129,36 @@ pub struct TrainArgs {
 pub enum ForesightCommand {
     /// Rollout error per horizon on a dataset, next to copy-last-frame and linear extrapolation.
     Eval(EvalArgs),
+    /// The paper's figure: ground-truth frames, PCA of true latents, PCA of predicted latents.
+    Viz(VizArgs),
+}
+
+#[derive(Args)]
+pub struct VizArgs {
+    /// A foresight checkpoint.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// LeRobot dataset to draw the episode from.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Episode position in the dataset.
+    #[arg(long, default_value_t = 0)]
+    episode: usize,
+    /// Start (history) frame.
+    #[arg(long, default_value_t = 0)]
+    start: usize,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
+    /// Redirect the DINOv2 weights folder recorded in the checkpoint.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// Rollout seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
 }
 
 #[derive(Args)]
@@ -362,24 +392,36 @@ impl Errors {
     }
 }
 
-pub fn run(cmd: ForesightCommand) -> Result<()> {
-    let ForesightCommand::Eval(args) = cmd;
-    let device = oflow_core::device::parse_device(&args.device)?;
-    let (model, metadata) = checkpoint::load(&args.checkpoint, &device)?;
+/// A checkpoint with everything needed to run it on images.
+struct Loaded {
+    model: oflow_foresight::Foresight,
+    rollout: RolloutConfig,
+    stride: usize,
+    encoder: ImageEncoder,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+}
+
+fn load_checkpoint(
+    path: &Path,
+    encoder_weights: Option<&PathBuf>,
+    device: &Device,
+) -> Result<Loaded> {
+    let (model, metadata) = checkpoint::load(path, device)?;
     let config: serde_json::Value = serde_json::from_str(&metadata[checkpoint::KEY_CONFIG])?;
     let field = |key: &str| {
         config
             .get(key)
             .cloned()
-            .ok_or_else(|| anyhow!("{}: oflow.config has no '{key}'", args.checkpoint.display()))
+            .ok_or_else(|| anyhow!("{}: oflow.config has no '{key}'", path.display()))
     };
     let rollout: RolloutConfig = serde_json::from_value(field("rollout")?)?;
     let train: TrainSettings = serde_json::from_value(field("train")?)?;
     let mut spec: EncoderSpec = serde_json::from_value(field("encoder")?)?;
-    if let (Some(dir), EncoderSpec::Dinov2 { weights, .. }) = (&args.encoder_weights, &mut spec) {
+    if let (Some(dir), EncoderSpec::Dinov2 { weights, .. }) = (encoder_weights, &mut spec) {
         *weights = dir.clone();
     }
-    let encoder = ImageEncoder::from_spec(&spec, &device)?;
+    let encoder = ImageEncoder::from_spec(&spec, device)?;
     let recorded = metadata
         .get("oflow.encoder_digest")
         .cloned()
@@ -387,20 +429,132 @@ pub fn run(cmd: ForesightCommand) -> Result<()> {
     if encoder.identity().digest() != recorded {
         bail!(
             "{}: trained on latents of encoder {}, but the config's encoder now gives {} ({}): pass --encoder-weights with the original weights",
-            args.checkpoint.display(),
+            path.display(),
             &recorded[..recorded.len().min(12)],
             &encoder.identity().digest()[..12],
             encoder.identity().label
         );
     }
-    let norm: BTreeMap<String, serde_json::Value> =
-        serde_json::from_str(&metadata["oflow.normalization"])?;
-    let mean: Vec<f32> = serde_json::from_value(norm["mean"].clone())?;
-    let std: Vec<f32> = serde_json::from_value(norm["std"].clone())?;
+    let norm: BTreeMap<String, serde_json::Value> = serde_json::from_str(
+        metadata
+            .get("oflow.normalization")
+            .ok_or_else(|| anyhow!("{}: no oflow.normalization", path.display()))?,
+    )?;
+    Ok(Loaded {
+        model,
+        rollout,
+        stride: train.stride,
+        encoder,
+        mean: serde_json::from_value(norm["mean"].clone())?,
+        std: serde_json::from_value(norm["std"].clone())?,
+    })
+}
+
+pub fn run(cmd: ForesightCommand) -> Result<()> {
+    match cmd {
+        ForesightCommand::Eval(args) => eval(args),
+        ForesightCommand::Viz(args) => viz(args),
+    }
+}
+
+fn viz(args: VizArgs) -> Result<()> {
+    use oflow_viz::{Image, Pca, RgbRange, panel_grid};
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let Loaded {
+        model,
+        rollout,
+        stride,
+        encoder,
+        mean,
+        std,
+    } = load_checkpoint(&args.checkpoint, args.encoder_weights.as_ref(), &device)?;
+    let dataset = LeRobotDataset::open(&args.dataset)?;
+    let camera = select_camera(&dataset, None)?;
+    let z = episode_latents(
+        &dataset,
+        args.episode,
+        &camera,
+        &encoder,
+        &device,
+        &mean,
+        &std,
+    )?;
+    let m = rollout.frames;
+    let last = args.start + m * stride;
+    if last >= z.len() {
+        bail!(
+            "episode {} has {} frames; --start {} needs {} (start + {m} frames at stride {stride}): choose an earlier --start",
+            args.episode,
+            z.len(),
+            args.start,
+            last + 1
+        );
+    }
+    let (l, c) = (model.config().tokens_per_frame(), model.config().latent_dim);
+    let history = Tensor::<4>::from_data(
+        TensorData::new(z[args.start].clone(), [1, 1, l, c]),
+        &device,
+    );
+    let predicted: Vec<f32> = model
+        .rollout(
+            history,
+            &rollout,
+            &mut rng_for(args.seed, 0, Stream::Sampling),
+        )?
+        .into_data()
+        .try_to_vec()
+        .map_err(|e| anyhow!("{e:?}"))?;
+    let frames: Vec<usize> = (0..=m).map(|k| args.start + k * stride).collect();
+    let truth: Vec<f32> = frames.iter().flat_map(|f| z[*f].iter().copied()).collect();
+    // One PCA and one color range, fitted on the true latents, color both rows.
+    let pca = Pca::fit(&truth, c, 3)?;
+    let true_proj = pca.project(&truth)?;
+    let range = RgbRange::fit(&true_proj);
+    let mut pred_all = z[args.start].clone();
+    pred_all.extend(&predicted);
+    let pred_proj = pca.project(&pred_all)?;
+    let episode = dataset.read_episode(args.episode)?;
+    let [rows, cols] = model.config().grid;
+    let (mut gt_row, mut true_row, mut pred_row) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, &f) in frames.iter().enumerate() {
+        let im = episode.image(&camera, f)?;
+        let (w, h, view) = encoder.view(oflow_encoder::RgbRef {
+            width: im.width,
+            height: im.height,
+            data: &im.rgb,
+        })?;
+        let (w, h) = (w as usize, h as usize);
+        gt_row.push(Image::from_rgb(w, h, view)?);
+        let colors = |proj: &[f32]| range.colors(&proj[k * l * 3..(k + 1) * l * 3]);
+        true_row
+            .push(Image::from_patch_colors(rows, cols, &colors(&true_proj))?.resize_nearest(w, h));
+        pred_row
+            .push(Image::from_patch_colors(rows, cols, &colors(&pred_proj))?.resize_nearest(w, h));
+    }
+    let figure = panel_grid(&[gt_row, true_row, pred_row], 4, [255, 255, 255]);
+    oflow_core::artifact::write_atomic(&args.out, &figure.to_png()?)?;
+    eprintln!(
+        "rows: frames {frames:?} of episode {}; PCA of true latents; PCA of predicted latents (first column: the history frame) -> {}",
+        args.episode,
+        args.out.display()
+    );
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> Result<()> {
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let Loaded {
+        model,
+        rollout,
+        stride,
+        encoder,
+        mean,
+        std,
+    } = load_checkpoint(&args.checkpoint, args.encoder_weights.as_ref(), &device)?;
 
     let dataset = LeRobotDataset::open(&args.dataset)?;
     let camera = select_camera(&dataset, None)?;
-    let (stride, horizon) = (train.stride, rollout.frames);
+    let horizon = rollout.frames;
     let l = model.config().tokens_per_frame();
     let c = model.config().latent_dim;
     let episodes = args

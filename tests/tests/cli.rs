@@ -588,6 +588,21 @@ fn train_foresight_then_evaluate_against_baselines() {
         "x",
     ]);
     assert!(err.contains("cut.safetensors"), "{err}");
+    // Reusing RUN/data collected with other simulator settings is refused.
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, TINY_STAGE1.replace("episodes = 3", "episodes = 4")).unwrap();
+    let err = err_line(&[
+        "train-foresight",
+        "--config",
+        other.to_str().unwrap(),
+        "--run-dir",
+        run_dir.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(
+        err.contains("3 episodes") && err.contains("4 episodes"),
+        "{err}"
+    );
     let bad = dir.path().join("bad.toml");
     std::fs::write(
         &bad,

@@ -56,7 +56,9 @@ pub struct DataSection {
     pub latent_dtype: LatentDtype,
 }
 
-/// A whole stage-I config file.
+/// A whole stage-I config file. The stage sections repeat `ForesightTrainConfig`'s fields
+/// instead of `#[serde(flatten)]`ing it, because serde cannot deny unknown fields through a
+/// flatten and a misspelled key must be an error.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ForesightRunConfig {
@@ -186,6 +188,39 @@ pub struct EvalArgs {
     device: String,
 }
 
+/// Refuse to reuse `RUN/data` when it was collected with other `[data.sim]` settings.
+fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
+    let path = dir.join("meta/oflow_sim.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: not a simulator dataset made by oflow", path.display()))?;
+    let meta: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", path.display()))?;
+    let episodes = meta["episodes"].as_array().cloned().unwrap_or_default();
+    let mut tasks: Vec<String> = episodes
+        .iter()
+        .filter_map(|e| e["task"].as_str().map(str::to_string))
+        .collect();
+    tasks.dedup();
+    let found = (meta["image_size"].as_u64(), episodes.len(), tasks.clone());
+    let wanted = (
+        Some(sim.image_size as u64),
+        sim.tasks.len() * sim.episodes,
+        sim.tasks.clone(),
+    );
+    if found != wanted {
+        bail!(
+            "{} was collected with tasks {tasks:?}, {} episodes, image size {}, but [data.sim] asks for tasks {:?}, {} episodes, image size {}: delete it or choose another --run-dir",
+            dir.display(),
+            found.1,
+            found.0.map_or("unknown".to_string(), |s| s.to_string()),
+            sim.tasks,
+            wanted.1,
+            sim.image_size
+        );
+    }
+    Ok(())
+}
+
 /// Collect or open the dataset, then open (and check) or build the latent cache.
 fn prepare_cache(
     config: &ForesightRunConfig,
@@ -198,6 +233,7 @@ fn prepare_cache(
         (None, Some(sim)) => {
             let dir = run_dir.join("data");
             if dir.exists() {
+                check_sim_provenance(&dir, sim)?;
                 eprintln!("reusing the simulator dataset {}", dir.display());
             } else {
                 let tasks = sim
@@ -269,8 +305,8 @@ pub fn train(args: TrainArgs) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let device = oflow_core::device::parse_device(&args.device)?;
     let encoder = ImageEncoder::from_spec(&config.encoder, &device)?;
-    eprintln!("encoder: {}", encoder.identity().label);
     let cache = prepare_cache(&config, &run_dir, &encoder, &device)?;
+    eprintln!("encoder: {}", encoder.identity().label);
     let resolved = toml::to_string_pretty(&config).context("serializing the resolved config")?;
     if !args.resume {
         oflow_core::artifact::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;

@@ -41,14 +41,14 @@ pub enum TrainError {
     #[error("cannot resume: {0}")]
     Resume(String),
     /// The loss stopped being a finite number.
-    #[error("step {step}: the loss is {loss}; training stopped before updating the weights{}", match checkpoint { Some(p) => format!(", the last good checkpoint is {}", p.display()), None => ", and no checkpoint had been written yet".to_string() })]
+    #[error("step {step}: the loss is {loss}; training stopped before updating the weights{}", match checkpoint { Some((p, s)) => format!(", the last good checkpoint is {} (step {s})", p.display()), None => ", and no checkpoint had been written yet".to_string() })]
     NonFinite {
         /// The step whose loss was not finite.
         step: u64,
         /// The value.
         loss: f64,
-        /// The last checkpoint on disk, if any.
-        checkpoint: Option<PathBuf>,
+        /// The last checkpoint on disk and its step, if any.
+        checkpoint: Option<(PathBuf, u64)>,
     },
     /// A file could not be read or written.
     #[error("{path}: {message}")]

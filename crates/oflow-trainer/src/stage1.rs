@@ -461,6 +461,8 @@ pub fn train_foresight(
         .map_err(io(&metrics_path))?;
     let mut last_loss = f64::NAN;
     let mut completed = start;
+    // The step of the checkpoint on disk (a resumed run starts from one).
+    let mut saved = options.resume.then_some(start);
     for step in start..t.steps {
         let started = Instant::now();
         let lr = schedule.at(step);
@@ -480,8 +482,7 @@ pub fn train_foresight(
                 return Err(TrainError::NonFinite {
                     step: step + 1,
                     loss: value,
-                    checkpoint: (completed > 0 || options.resume)
-                        .then(|| dir.join(CHECKPOINT_FILE)),
+                    checkpoint: saved.map(|step| (dir.join(CHECKPOINT_FILE), step)),
                 });
             }
             loss_sum += value;
@@ -513,6 +514,7 @@ pub fn train_foresight(
         let stop = options.stop_after.is_some_and(|s| completed >= s);
         if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
             run.save(&model, &optim, completed)?;
+            saved = Some(completed);
         }
         if stop {
             break;

@@ -236,15 +236,30 @@ fn runs_refuse_to_clobber_or_mix_and_stop_on_non_finite_loss() {
             step, checkpoint, ..
         } => {
             assert!(*step >= 2, "step 1 starts from finite weights");
-            let path = checkpoint
+            let (path, saved) = checkpoint
                 .as_ref()
                 .expect("earlier steps were checkpointed");
+            assert_eq!(*saved, step - 1);
             let meta = oflow_foresight::checkpoint::read_metadata(path).unwrap();
-            assert_eq!(meta["oflow.step"], (step - 1).to_string());
+            assert_eq!(meta["oflow.step"], saved.to_string());
         }
         other => panic!("expected a non-finite loss, got {other}"),
     }
     assert!(err.to_string().contains("last good checkpoint"), "{err}");
+    // Without any checkpoint yet, the message does not point at one.
+    wild.train.checkpoint_every = 100;
+    let err = run(
+        &wild,
+        &cache,
+        &tmp.path().join("wild2"),
+        RunOptions::default(),
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("no checkpoint had been written yet"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use burn::tensor::{Device, Tensor, TensorData};
 use clap::{Args, Subcommand};
-use oflow_data::{DatasetIdentity, LeRobotDataset};
+use oflow_data::{DatasetIdentity, Episode, LeRobotDataset};
 use oflow_encoder::{EncoderSpec, ImageEncoder};
 use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig, checkpoint};
 use oflow_latents::{
@@ -348,19 +348,17 @@ pub fn train(args: TrainArgs) -> Result<()> {
 
 /// Encode every frame of episode `position` and standardize: `[T, L·C]`.
 fn episode_latents(
-    dataset: &LeRobotDataset,
-    position: usize,
+    episode: &Episode,
     camera: &str,
     encoder: &ImageEncoder,
     device: &Device,
     mean: &[f32],
     std: &[f32],
 ) -> Result<Vec<Vec<f32>>> {
-    let episode = dataset.read_episode(position)?;
     let mut frames = Vec::with_capacity(episode.length);
     for start in (0..episode.length).step_by(16) {
         let end = (start + 16).min(episode.length);
-        let pixels = frame_pixels(&episode, camera, start..end, encoder, device)?;
+        let pixels = frame_pixels(episode, camera, start..end, encoder, device)?;
         let values: Vec<f32> = encoder
             .patch_tokens(pixels)?
             .into_data()
@@ -428,8 +426,10 @@ impl Errors {
     }
 }
 
-/// A checkpoint with everything needed to run it on images.
+/// A checkpoint with everything needed to run it on the images of a dataset.
 struct Loaded {
+    dataset: LeRobotDataset,
+    camera: String,
     model: oflow_foresight::Foresight,
     rollout: RolloutConfig,
     stride: usize,
@@ -441,6 +441,7 @@ struct Loaded {
 fn load_checkpoint(
     path: &Path,
     encoder_weights: Option<&PathBuf>,
+    dataset: &Path,
     device: &Device,
 ) -> Result<Loaded> {
     let (model, metadata) = checkpoint::load(path, device)?;
@@ -476,7 +477,11 @@ fn load_checkpoint(
             .get("oflow.normalization")
             .ok_or_else(|| anyhow!("{}: no oflow.normalization", path.display()))?,
     )?;
+    let dataset = LeRobotDataset::open(dataset)?;
+    let camera = select_camera(&dataset, None)?;
     Ok(Loaded {
+        dataset,
+        camera,
         model,
         rollout,
         stride: train.stride,
@@ -497,24 +502,22 @@ fn viz(args: VizArgs) -> Result<()> {
     use oflow_viz::{Image, Pca, RgbRange, panel_grid};
     let device = oflow_core::device::parse_device(&args.device)?;
     let Loaded {
+        dataset,
+        camera,
         model,
         rollout,
         stride,
         encoder,
         mean,
         std,
-    } = load_checkpoint(&args.checkpoint, args.encoder_weights.as_ref(), &device)?;
-    let dataset = LeRobotDataset::open(&args.dataset)?;
-    let camera = select_camera(&dataset, None)?;
-    let z = episode_latents(
-        &dataset,
-        args.episode,
-        &camera,
-        &encoder,
+    } = load_checkpoint(
+        &args.checkpoint,
+        args.encoder_weights.as_ref(),
+        &args.dataset,
         &device,
-        &mean,
-        &std,
     )?;
+    let episode = dataset.read_episode(args.episode)?;
+    let z = episode_latents(&episode, &camera, &encoder, &device, &mean, &std)?;
     let m = rollout.frames;
     let last = args.start + m * stride;
     if last >= z.len() {
@@ -549,7 +552,6 @@ fn viz(args: VizArgs) -> Result<()> {
     let mut pred_all = z[args.start].clone();
     pred_all.extend(&predicted);
     let pred_proj = pca.project(&pred_all)?;
-    let episode = dataset.read_episode(args.episode)?;
     let [rows, cols] = model.config().grid;
     let (mut gt_row, mut true_row, mut pred_row) = (Vec::new(), Vec::new(), Vec::new());
     for (k, &f) in frames.iter().enumerate() {
@@ -580,16 +582,20 @@ fn viz(args: VizArgs) -> Result<()> {
 fn eval(args: EvalArgs) -> Result<()> {
     let device = oflow_core::device::parse_device(&args.device)?;
     let Loaded {
+        dataset,
+        camera,
         model,
         rollout,
         stride,
         encoder,
         mean,
         std,
-    } = load_checkpoint(&args.checkpoint, args.encoder_weights.as_ref(), &device)?;
-
-    let dataset = LeRobotDataset::open(&args.dataset)?;
-    let camera = select_camera(&dataset, None)?;
+    } = load_checkpoint(
+        &args.checkpoint,
+        args.encoder_weights.as_ref(),
+        &args.dataset,
+        &device,
+    )?;
     let horizon = rollout.frames;
     let l = model.config().tokens_per_frame();
     let c = model.config().latent_dim;
@@ -605,7 +611,8 @@ fn eval(args: EvalArgs) -> Result<()> {
     let mut starts_total = 0;
     let bar = crate::progress(episodes as u64, "eval");
     for position in 0..episodes {
-        let z = episode_latents(&dataset, position, &camera, &encoder, &device, &mean, &std)?;
+        let episode = dataset.read_episode(position)?;
+        let z = episode_latents(&episode, &camera, &encoder, &device, &mean, &std)?;
         // Starts leave one stride of history (for linear extrapolation) and M strides of future.
         let starts: Vec<usize> = (stride..z.len().saturating_sub(horizon * stride))
             .step_by(stride)

@@ -96,6 +96,39 @@ fn assert_close(a: &[f32], b: &[f32], tol: f32) {
     assert!(worst <= tol, "max abs difference {worst} > {tol}");
 }
 
+/// A one-episode 28×28 dataset and its default (f16, pixel-patch seed 0) cache.
+struct Fixture {
+    tmp: tempfile::TempDir,
+    device: Device,
+    dataset: LeRobotDataset,
+    encoder: ImageEncoder,
+    out: PathBuf,
+}
+
+fn default_cache() -> Fixture {
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let dataset = write_dataset(&tmp.path().join("data"), 28, 1, 0);
+    let encoder = pixel_patch(0, &device);
+    let out = tmp.path().join("cache");
+    encode_dataset(
+        &dataset,
+        &encoder,
+        &device,
+        &out,
+        &EncodeOptions::default(),
+        |_| {},
+    )
+    .unwrap();
+    Fixture {
+        tmp,
+        device,
+        dataset,
+        encoder,
+        out,
+    }
+}
+
 #[test]
 fn pixel_patch_cache_round_trips_and_records_statistics() {
     let tmp = tempfile::tempdir().unwrap();
@@ -150,20 +183,13 @@ fn pixel_patch_cache_round_trips_and_records_statistics() {
 
 #[test]
 fn f16_cache_is_within_half_precision() {
-    let tmp = tempfile::tempdir().unwrap();
-    let device = Device::flex();
-    let dataset = write_dataset(&tmp.path().join("data"), 28, 1, 0);
-    let encoder = pixel_patch(0, &device);
-    let out = tmp.path().join("cache");
-    encode_dataset(
-        &dataset,
-        &encoder,
-        &device,
-        &out,
-        &EncodeOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    let Fixture {
+        tmp: _tmp,
+        device,
+        dataset,
+        encoder,
+        out,
+    } = default_cache();
     let expected = direct_latents(&dataset, &encoder, &device, 0);
     let mut episode = LatentCache::open(&out).unwrap().episode(0).unwrap();
     let cached = episode.frames(&[0, 1, 2, 3, 4]).unwrap();
@@ -181,21 +207,14 @@ fn f16_cache_is_within_half_precision() {
 
 #[test]
 fn mismatched_encoder_or_dataset_is_refused_naming_both() {
-    let tmp = tempfile::tempdir().unwrap();
-    let device = Device::flex();
-    let dataset = write_dataset(&tmp.path().join("data"), 28, 1, 0);
+    let Fixture {
+        tmp,
+        device,
+        dataset: _dataset,
+        encoder,
+        out,
+    } = default_cache();
     let other = write_dataset(&tmp.path().join("other"), 28, 1, 5);
-    let encoder = pixel_patch(0, &device);
-    let out = tmp.path().join("cache");
-    encode_dataset(
-        &dataset,
-        &encoder,
-        &device,
-        &out,
-        &EncodeOptions::default(),
-        |_| {},
-    )
-    .unwrap();
     let cache = LatentCache::open(&out).unwrap();
 
     let err = cache
@@ -222,20 +241,13 @@ fn mismatched_encoder_or_dataset_is_refused_naming_both() {
 
 #[test]
 fn failed_or_refused_runs_keep_the_earlier_cache() {
-    let tmp = tempfile::tempdir().unwrap();
-    let device = Device::flex();
-    let dataset = write_dataset(&tmp.path().join("data"), 28, 1, 0);
-    let encoder = pixel_patch(0, &device);
-    let out = tmp.path().join("cache");
-    encode_dataset(
-        &dataset,
-        &encoder,
-        &device,
-        &out,
-        &EncodeOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    let Fixture {
+        tmp,
+        device,
+        dataset,
+        encoder,
+        out,
+    } = default_cache();
     let before = std::fs::read(out.join("manifest.json")).unwrap();
 
     // Without --overwrite the run is refused up front.
@@ -275,20 +287,13 @@ fn failed_or_refused_runs_keep_the_earlier_cache() {
 
 #[test]
 fn truncated_shards_and_foreign_manifests_are_refused_by_name() {
-    let tmp = tempfile::tempdir().unwrap();
-    let device = Device::flex();
-    let dataset = write_dataset(&tmp.path().join("data"), 28, 1, 0);
-    let encoder = pixel_patch(0, &device);
-    let out = tmp.path().join("cache");
-    encode_dataset(
-        &dataset,
-        &encoder,
-        &device,
-        &out,
-        &EncodeOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    let Fixture {
+        tmp,
+        device: _device,
+        dataset: _dataset,
+        encoder: _encoder,
+        out,
+    } = default_cache();
 
     let shard = out.join("episodes/episode_000000.safetensors");
     let bytes = std::fs::read(&shard).unwrap();

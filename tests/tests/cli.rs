@@ -618,3 +618,172 @@ fn train_foresight_then_evaluate_against_baselines() {
     ]);
     assert!(err.contains("bad.toml") && err.contains("layerz"), "{err}");
 }
+
+#[test]
+fn factorize_writes_every_level_and_refuses_bad_features() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let input = root.join("tests/fixtures/kmeans/blobs.safetensors");
+    let input_s = input.to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("clusters.safetensors");
+    let run = oflow(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--k",
+        "1,2,4,8",
+        "--iters",
+        "8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    assert!(stderr.contains("ms/frame"), "{stderr}");
+    let bytes = std::fs::read(&out).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    for k in [1usize, 2, 4, 8] {
+        assert_eq!(
+            file.tensor(&format!("centroids_k{k}")).unwrap().shape(),
+            [16, k, 32]
+        );
+        assert_eq!(
+            file.tensor(&format!("assignments_k{k}")).unwrap().shape(),
+            [16, 256]
+        );
+        assert_eq!(file.tensor(&format!("inertia_k{k}")).unwrap().shape(), [16]);
+        assert_eq!(
+            file.tensor(&format!("sizes_k{k}")).unwrap().shape(),
+            [16, k]
+        );
+    }
+    // Every label indexes a centroid of its level.
+    let labels = file.tensor("assignments_k8").unwrap();
+    assert!(labels.data().chunks_exact(8).all(|b| {
+        let v = i64::from_le_bytes(b.try_into().unwrap());
+        (0..8).contains(&v)
+    }));
+
+    // Bad input: a missing tensor (listing what is there), a wrong rank, K above L, and the
+    // output path pointing at the input, which is refused before anything is written.
+    let bad = dir.path().join("bad.safetensors");
+    let bad_s = bad.to_str().unwrap();
+    let err = err_line(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--key",
+        "latents",
+        "--out",
+        bad_s,
+    ]);
+    assert!(
+        err.contains("no tensor 'latents'") && err.contains("features"),
+        "{err}"
+    );
+    let err = err_line(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--key",
+        "sklearn_total_inertia",
+        "--out",
+        bad_s,
+    ]);
+    assert!(err.contains("expected [B, L, d]"), "{err}");
+    let err = err_line(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--k",
+        "300",
+        "--out",
+        bad_s,
+    ]);
+    assert!(err.contains("K = 300"), "{err}");
+    assert!(!bad.exists(), "a refused run wrote its output");
+    let err = err_line(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("pass --overwrite"), "{err}");
+    let run = oflow(&[
+        "factorize",
+        "--features",
+        input_s,
+        "--k",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--overwrite",
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let bytes = std::fs::read(&out).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert!(file.tensor("centroids_k2").is_ok() && file.tensor("centroids_k8").is_err());
+    let before = std::fs::read(&input).unwrap();
+    let err = err_line(&["factorize", "--features", input_s, "--out", input_s]);
+    assert!(err.contains("is the input file"), "{err}");
+    assert_eq!(std::fs::read(&input).unwrap(), before);
+}
+
+#[test]
+fn factorize_viz_draws_one_panel_per_k() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let frame = dir.path().join("frame.png");
+    let run = oflow(&[
+        "sim",
+        "render",
+        "--task",
+        "conveyor-pick",
+        "--frames",
+        "1",
+        "--out",
+        frame.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let mut figures = Vec::new();
+    for name in ["a.png", "b.png"] {
+        let out = dir.path().join(name);
+        let run = oflow(&[
+            "factorize",
+            "viz",
+            "--image",
+            frame.to_str().unwrap(),
+            "--encoder",
+            root.join("configs/encoders/pixel-patch.toml")
+                .to_str()
+                .unwrap(),
+            "--k",
+            "2,4,6,8,12",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(run.status.success(), "{stderr}");
+        assert!(stderr.contains("K=12: sizes"), "{stderr}");
+        figures.push(std::fs::read(&out).unwrap());
+    }
+    assert_eq!(
+        figures[0], figures[1],
+        "same inputs must give the same figure"
+    );
+    let image = oflow_data::decode_png(&figures[0]).unwrap();
+    // Six panels (input + five K) of the 112 px view drawn at 224 px under a 14 px caption.
+    assert_eq!(
+        (image.width, image.height),
+        (4 + 6 * (224 + 4), 4 + 224 + 14 + 4)
+    );
+}

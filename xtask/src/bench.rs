@@ -1,4 +1,4 @@
-//! `cargo xtask bench <sim|data|encoder|foresight|all>`: release-build benchmarks. Each is a `harness = false`
+//! `cargo xtask bench <sim|data|encoder|foresight|factorization|all>`: release-build benchmarks. Each is a `harness = false`
 //! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
 //! machine it ran on.
 
@@ -13,14 +13,18 @@ pub fn run(args: &[String]) -> Result<()> {
         "data" => &[("oflow-data", "data")],
         "encoder" => &[("oflow-encoder", "encoder")],
         "foresight" => &[("oflow-foresight", "foresight")],
+        "factorization" => &[("oflow-factorization", "factorize")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
             ("oflow-encoder", "encoder"),
             ("oflow-foresight", "foresight"),
+            ("oflow-factorization", "factorize"),
         ],
         other => {
-            bail!("unknown benchmark '{other}': expected sim, data, encoder, foresight or all")
+            bail!(
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization or all"
+            )
         }
     };
     for (package, bench) in targets {

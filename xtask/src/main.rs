@@ -34,7 +34,7 @@ fn run() -> Result<()> {
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
-                 bench <sim|data|encoder|foresight|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 bench <sim|data|encoder|foresight|factorization|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
                  demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training"
             );

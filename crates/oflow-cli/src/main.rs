@@ -8,6 +8,7 @@
 mod dataset_cmd;
 mod device_cmd;
 mod encoder_cmd;
+mod factorize_cmd;
 mod foresight_cmd;
 mod latents_cmd;
 mod plot;
@@ -47,6 +48,8 @@ enum Command {
     /// Foresight checkpoints: evaluation.
     #[command(subcommand)]
     Foresight(foresight_cmd::ForesightCommand),
+    /// Object-aware factorization: hierarchical K-means over patch features.
+    Factorize(factorize_cmd::FactorizeCmd),
     /// Compute backends.
     #[command(subcommand)]
     Device(DeviceCommand),
@@ -69,6 +72,7 @@ fn main() {
         Command::Cache(cmd) => latents_cmd::run(cmd),
         Command::TrainForesight(args) => foresight_cmd::train(args),
         Command::Foresight(cmd) => foresight_cmd::run(cmd),
+        Command::Factorize(cmd) => factorize_cmd::run(cmd),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

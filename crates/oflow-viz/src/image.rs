@@ -98,6 +98,52 @@ impl Image {
     }
 }
 
+/// Twelve well-separated colors for categorical maps such as cluster labels (Tableau 10 plus
+/// olive and cyan); [`categorical`] cycles through them.
+pub const CATEGORICAL: [[u8; 3]; 12] = [
+    [78, 121, 167],
+    [242, 142, 43],
+    [225, 87, 89],
+    [118, 183, 178],
+    [89, 161, 79],
+    [237, 201, 72],
+    [176, 122, 161],
+    [255, 157, 167],
+    [156, 117, 95],
+    [186, 176, 172],
+    [188, 189, 34],
+    [23, 190, 207],
+];
+
+/// The color of category `i` (cycling after 12).
+pub fn categorical(i: usize) -> [u8; 3] {
+    CATEGORICAL[i % CATEGORICAL.len()]
+}
+
+impl Image {
+    /// `(1 − alpha)·self + alpha·over`, pixel by pixel; both images must have the same size.
+    pub fn blend(&self, over: &Image, alpha: f32) -> Result<Image, VizError> {
+        if (self.width, self.height) != (over.width, over.height) {
+            return Err(VizError::Shape(format!(
+                "blending a {}x{} image over a {}x{} one",
+                over.width, over.height, self.width, self.height
+            )));
+        }
+        let alpha = alpha.clamp(0.0, 1.0);
+        let rgb = self
+            .rgb
+            .iter()
+            .zip(&over.rgb)
+            .map(|(a, b)| ((1.0 - alpha) * *a as f32 + alpha * *b as f32).round() as u8)
+            .collect();
+        Ok(Image {
+            width: self.width,
+            height: self.height,
+            rgb,
+        })
+    }
+}
+
 /// Lay panels out in rows (each row left to right) with `gap` pixels of `background`
 /// between and around them. Rows may have different lengths and panels different sizes.
 pub fn panel_grid(rows: &[Vec<Image>], gap: usize, background: [u8; 3]) -> Image {
@@ -127,6 +173,16 @@ pub fn panel_grid(rows: &[Vec<Image>], gap: usize, background: [u8; 3]) -> Image
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn blending_mixes_and_checks_sizes() {
+        let black = Image::filled(2, 1, [0, 0, 0]);
+        let white = Image::filled(2, 1, [255, 255, 255]);
+        assert_eq!(black.blend(&white, 0.5).unwrap().rgb, vec![128; 6]);
+        assert_eq!(black.blend(&white, 0.0).unwrap(), black);
+        assert!(black.blend(&Image::filled(1, 1, [0, 0, 0]), 0.5).is_err());
+        assert_eq!(categorical(13), CATEGORICAL[1]);
+    }
 
     #[test]
     fn patch_maps_upscale_blockwise_and_grids_place_panels() {

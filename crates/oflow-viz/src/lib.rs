@@ -4,7 +4,8 @@
 //! PCA uses faer's symmetric eigensolver on the feature covariance; one fit can color several
 //! sets of features (ground-truth and predicted latents) so their colors are comparable.
 //!
-//! Also: line plots of training curves with axes and labels ([`plot`]).
+//! Also: line plots of training curves with axes and labels ([`plot`]), and a categorical
+//! palette with alpha blending for label maps such as K-means clusters.
 //!
 //! What it does not do: run encoders or models or read datasets. Callers produce feature
 //! arrays and decide the layout.
@@ -31,7 +32,7 @@ mod image;
 mod pca;
 pub mod plot;
 
-pub use image::{Image, panel_grid};
+pub use image::{CATEGORICAL, Image, categorical, panel_grid};
 pub use pca::{Pca, RgbRange};
 pub use plot::{LinePlot, Series};
 

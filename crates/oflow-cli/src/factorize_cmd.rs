@@ -1,0 +1,340 @@
+//! `oflow factorize` (hierarchical K-means over a `features` tensor in a safetensors file) and
+//! `oflow factorize viz` (per-patch cluster maps of one image at several K, the paper's
+//! figure).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use burn::tensor::{Int, Tensor, TensorData};
+use clap::{Args, Subcommand};
+use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
+use oflow_factorization::{FactorizerConfig, KMeansConfig};
+use oflow_viz::{Image, categorical, panel_grid, plot::draw_text};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct FactorizeCmd {
+    #[command(subcommand)]
+    viz: Option<FactorizeSub>,
+    #[command(flatten)]
+    run: FactorizeArgs,
+}
+
+#[derive(Subcommand)]
+enum FactorizeSub {
+    /// Per-patch cluster maps over an image for several K (PNG).
+    Viz(VizArgs),
+}
+
+#[derive(Args)]
+struct FactorizeArgs {
+    /// Safetensors file holding the features [B, L, d] (f32, f16, bf16 or f64).
+    #[arg(long, required = true)]
+    features: Option<PathBuf>,
+    /// Name of the features tensor in that file.
+    #[arg(long, default_value = "features")]
+    key: String,
+    /// Cluster counts, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+    k: Vec<usize>,
+    /// Lloyd iterations at most.
+    #[arg(long, default_value_t = 8)]
+    iters: usize,
+    /// Optional early stop (relative to the mean feature variance, as scikit-learn's tol).
+    #[arg(long)]
+    tolerance: Option<f64>,
+    /// Seed of the k-means++ draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output safetensors file: centroids_k{K} [B, K, d], assignments_k{K} [B, L],
+    /// inertia_k{K} [B], sizes_k{K} [B, K].
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
+    /// Replace an existing output file (only once the new one is complete).
+    #[arg(long)]
+    overwrite: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+#[derive(Args)]
+struct VizArgs {
+    /// A PNG image.
+    #[arg(long)]
+    image: PathBuf,
+    /// Encoder config (configs/encoders/*.toml).
+    #[arg(long)]
+    encoder: PathBuf,
+    /// Cluster counts, one panel each.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,6,8,12")]
+    k: Vec<usize>,
+    /// Lloyd iterations at most.
+    #[arg(long, default_value_t = 8)]
+    iters: usize,
+    /// Seed of the k-means++ draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+pub fn run(cmd: FactorizeCmd) -> Result<()> {
+    match cmd.viz {
+        Some(FactorizeSub::Viz(args)) => viz(args),
+        None => factorize(cmd.run),
+    }
+}
+
+fn factorize(args: FactorizeArgs) -> Result<()> {
+    let (input, out) = match (&args.features, &args.out) {
+        (Some(i), Some(o)) => (i.clone(), o.clone()),
+        _ => bail!("give --features IN.safetensors and --out OUT.safetensors"),
+    };
+    if same_file(&input, &out) {
+        bail!(
+            "--out {} is the input file: write the clusters elsewhere so the features are kept",
+            out.display()
+        );
+    }
+    if out.exists() && !args.overwrite {
+        bail!(
+            "{} exists: pass --overwrite to replace it (it is kept until the new file is complete)",
+            out.display()
+        );
+    }
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let (shape, values) = read_features(&input, &args.key)?;
+    let config = FactorizerConfig {
+        levels: args.k.clone(),
+        iters: args.iters,
+        tolerance: args.tolerance,
+        seed: args.seed,
+        local_trials: None,
+    };
+    let factorizer = config.init()?;
+    let features = Tensor::<3>::from_data(TensorData::new(values, shape), &device);
+    let start = std::time::Instant::now();
+    let result = factorizer
+        .forward(features)
+        .with_context(|| format!("{}: tensor '{}'", input.display(), args.key))?;
+    let secs = start.elapsed().as_secs_f64();
+
+    let [b, l, d] = shape;
+    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    let mut summary = Vec::new();
+    for level in &result.levels {
+        let k = level.k;
+        let centroids = floats(level.centroids.clone())?;
+        let inertia = floats(level.inertia.clone())?;
+        let assignments = ints(level.assignments.clone())?;
+        let sizes: Vec<i64> = level.sizes.iter().flatten().map(|s| *s as i64).collect();
+        summary.push(format!(
+            "K={k}: inertia {:.4e}",
+            inertia.iter().map(|v| *v as f64).sum::<f64>()
+        ));
+        tensors.push((
+            format!("centroids_k{k}"),
+            Dtype::F32,
+            vec![b, k, d],
+            f32_bytes(&centroids),
+        ));
+        tensors.push((
+            format!("assignments_k{k}"),
+            Dtype::I64,
+            vec![b, l],
+            i64_bytes(&assignments),
+        ));
+        tensors.push((
+            format!("inertia_k{k}"),
+            Dtype::F32,
+            vec![b],
+            f32_bytes(&inertia),
+        ));
+        tensors.push((
+            format!("sizes_k{k}"),
+            Dtype::I64,
+            vec![b, k],
+            i64_bytes(&sizes),
+        ));
+    }
+    let views = tensors
+        .iter()
+        .map(|(name, dtype, shape, bytes)| {
+            TensorView::new(*dtype, shape.clone(), bytes)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| anyhow!("{name}: {e}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let metadata = HashMap::from([
+        ("oflow.kind".to_string(), "factorization".to_string()),
+        ("oflow.config".to_string(), serde_json::to_string(&config)?),
+        ("oflow.source".to_string(), input.display().to_string()),
+    ]);
+    let bytes = safetensors::serialize(views, Some(metadata))?;
+    oflow_core::artifact::write_atomic(&out, &bytes)?;
+    eprintln!(
+        "{b} frames of {l} x {d} from {} in {:.3} s ({:.2} ms/frame); {} -> {}",
+        input.display(),
+        secs,
+        1e3 * secs / b as f64,
+        summary.join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
+/// The `[B, L, d]` features of `path`, converted to f32.
+fn read_features(path: &Path, key: &str) -> Result<([usize; 3], Vec<f32>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let file = SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let view = file.tensor(key).map_err(|_| {
+        let mut names = file.names();
+        names.sort();
+        anyhow!(
+            "{}: no tensor '{key}' (has: {}); pass --key NAME",
+            path.display(),
+            names.join(", ")
+        )
+    })?;
+    let shape: [usize; 3] = view.shape().try_into().map_err(|_| {
+        anyhow!(
+            "{}: tensor '{key}' has shape {:?}, expected [B, L, d] (frames, patches, width)",
+            path.display(),
+            view.shape()
+        )
+    })?;
+    let data = view.data();
+    let values: Vec<f32> = match view.dtype() {
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect(),
+        Dtype::F64 => data
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        Dtype::F16 => data
+            .chunks_exact(2)
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => data
+            .chunks_exact(2)
+            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        other => bail!(
+            "{}: tensor '{key}' is {other:?}, expected a float tensor (F32, F16, BF16 or F64)",
+            path.display()
+        ),
+    };
+    Ok((shape, values))
+}
+
+fn floats<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| anyhow!("{e:?}"))
+}
+
+fn ints(t: Tensor<2, Int>) -> Result<Vec<i64>> {
+    t.into_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .map_err(|e| anyhow!("{e:?}"))
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn i64_bytes(v: &[i64]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn viz(args: VizArgs) -> Result<()> {
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let spec = EncoderSpec::from_file(&args.encoder)?;
+    let encoder = ImageEncoder::from_spec(&spec, &device)?;
+    let bytes =
+        std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
+    let img =
+        oflow_data::decode_png(&bytes).map_err(|e| anyhow!("{}: {e}", args.image.display()))?;
+    let rgb = RgbRef {
+        width: img.width,
+        height: img.height,
+        data: &img.rgb,
+    };
+    let (w, h, view) = encoder
+        .view(rgb)
+        .with_context(|| args.image.display().to_string())?;
+    let (w, h) = (w as usize, h as usize);
+    let features = encoder
+        .encode(&[rgb], &device)
+        .with_context(|| args.image.display().to_string())?;
+    let patch = encoder.patch_size();
+    let (rows, cols) = (h / patch, w / patch);
+    let tokens = features.dims()[1];
+    if tokens != rows * cols {
+        bail!(
+            "{}: the encoder returned {tokens} patch tokens for a {w}x{h} view, expected {rows}x{cols}",
+            args.image.display()
+        );
+    }
+    let view = Image::from_rgb(w, h, view)?;
+    // Panels are drawn at least 224 px wide so labels stay readable on small views.
+    let scale = (224 / w.max(1)).max(1);
+    let view_panel = view.resize_nearest(w * scale, h * scale);
+    let mut panels = vec![labeled(view_panel.clone(), "input")];
+    let mut summary = Vec::new();
+    for &k in &args.k {
+        let kmeans = KMeansConfig {
+            iters: args.iters,
+            seed: args.seed,
+            ..KMeansConfig::new(k)
+        }
+        .init()?;
+        let clustering = kmeans
+            .forward(features.clone())
+            .with_context(|| format!("{}: K = {k}", args.image.display()))?;
+        let labels = ints(clustering.assignments)?;
+        let colors: Vec<[u8; 3]> = labels.iter().map(|c| categorical(*c as usize)).collect();
+        let map = Image::from_patch_colors(rows, cols, &colors)?
+            .resize_nearest(cols * patch * scale, rows * patch * scale);
+        let panel = view_panel.blend(&map, 0.6)?;
+        summary.push(format!("K={k}: sizes {:?}", clustering.sizes[0]));
+        panels.push(labeled(panel, &format!("K={k}")));
+    }
+    let figure = panel_grid(&[panels], 4, [255, 255, 255]);
+    oflow_core::artifact::write_atomic(&args.out, &figure.to_png()?)?;
+    eprintln!(
+        "{}: {rows}x{cols} patches, {}; {} -> {}",
+        encoder.identity().label,
+        args.image.display(),
+        summary.join("; "),
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// A panel with a caption strip on top.
+fn labeled(panel: Image, text: &str) -> Image {
+    let mut out = Image::filled(panel.width, panel.height + 14, [255, 255, 255]);
+    draw_text(&mut out, 2, 3, text, [0, 0, 0], 1);
+    out.blit(&panel, 0, 14);
+    out
+}

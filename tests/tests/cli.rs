@@ -456,6 +456,9 @@ heads = 2
 rope_axes = [4, 6, 6]
 freq_dim = 32
 
+[objective]
+clean_history = 1
+
 [rollout]
 frames = 2
 steps = 2
@@ -467,6 +470,7 @@ tube_frames = 3
 stride = 4
 lr = 1e-3
 checkpoint_every = 2
+ema_decay = 0.9
 "#;
 
 #[test]
@@ -538,6 +542,33 @@ fn train_foresight_then_evaluate_against_baselines() {
         assert!(values.iter().all(|v| v.as_f64().unwrap().is_finite()));
     }
     assert!(report["starts"].as_u64().unwrap() > 0);
+    assert_eq!(report["weights"], "ema 0.9");
+    assert!(run_dir.join("foresight_train.safetensors").exists());
+    // The paper's T ablation: --steps overrides the checkpoint's Euler steps.
+    let one_step = ok_json(&[
+        "foresight",
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--dataset",
+        run_dir.join("data").to_str().unwrap(),
+        "--steps",
+        "1",
+        "--json",
+    ]);
+    assert_eq!(one_step["rollout"]["steps"], 1);
+    assert_eq!(one_step["copy_last_mse"], report["copy_last_mse"]);
+    let err = err_line(&[
+        "foresight",
+        "eval",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--dataset",
+        run_dir.join("data").to_str().unwrap(),
+        "--steps",
+        "0",
+    ]);
+    assert!(err.contains("--steps 0"), "{err}");
 
     // The figure: 3 rows (frames, PCA of truth, PCA of prediction) of M + 1 = 3 panels.
     let figure = dir.path().join("viz.png");

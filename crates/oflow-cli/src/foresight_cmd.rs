@@ -180,6 +180,10 @@ pub struct EvalArgs {
     /// Rollout seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Euler steps per predicted frame (T); default: the checkpoint's rollout config. The
+    /// paper ablates T in {1, 4, 8, 16}; T = 1 returns the model's estimate of the mean frame.
+    #[arg(long)]
+    steps: Option<usize>,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -436,6 +440,8 @@ struct Loaded {
     encoder: ImageEncoder,
     mean: Vec<f32>,
     std: Vec<f32>,
+    /// Which weights the file holds: "raw" or "ema <decay>".
+    weights: String,
 }
 
 fn load_checkpoint(
@@ -488,6 +494,10 @@ fn load_checkpoint(
         encoder,
         mean: serde_json::from_value(norm["mean"].clone())?,
         std: serde_json::from_value(norm["std"].clone())?,
+        weights: metadata
+            .get(oflow_trainer::stage1::KEY_WEIGHTS)
+            .cloned()
+            .unwrap_or_else(|| "raw".to_string()),
     })
 }
 
@@ -510,6 +520,7 @@ fn viz(args: VizArgs) -> Result<()> {
         encoder,
         mean,
         std,
+        ..
     } = load_checkpoint(
         &args.checkpoint,
         args.encoder_weights.as_ref(),
@@ -585,17 +596,24 @@ fn eval(args: EvalArgs) -> Result<()> {
         dataset,
         camera,
         model,
-        rollout,
+        mut rollout,
         stride,
         encoder,
         mean,
         std,
+        weights,
     } = load_checkpoint(
         &args.checkpoint,
         args.encoder_weights.as_ref(),
         &args.dataset,
         &device,
     )?;
+    if let Some(steps) = args.steps {
+        if steps == 0 {
+            bail!("--steps 0: a rollout needs at least one Euler step per frame");
+        }
+        rollout.steps = steps;
+    }
     let horizon = rollout.frames;
     let l = model.config().tokens_per_frame();
     let c = model.config().latent_dim;
@@ -662,6 +680,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         "starts": starts_total,
         "stride": stride,
         "rollout": rollout,
+        "weights": weights,
         "space": "standardized latents (checkpoint normalization)",
         "model_mse": model_err.mse(),
         "copy_last_mse": copy_err.mse(),
@@ -674,10 +693,11 @@ fn eval(args: EvalArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         eprintln!(
-            "{} starts over {episodes} episodes of {}, encoder {}",
+            "{} starts over {episodes} episodes of {}, encoder {}, {weights} weights, T = {}",
             starts_total,
             args.dataset.display(),
-            encoder.identity().label
+            encoder.identity().label,
+            rollout.steps
         );
         eprintln!("  m   model MSE   copy-last   linear      model cos  copy cos  linear cos");
         let (a, b, cc) = (model_err.mse(), copy_err.mse(), linear_err.mse());

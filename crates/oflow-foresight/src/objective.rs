@@ -1,7 +1,9 @@
 //! The stage-I objective: Diffusion Forcing over a tube of frames, trained in parallel.
 //!
 //! Each frame gets an independent time `t_f` from the sampler; with probability `clean_prob`
-//! a frame is kept clean (`t_f = 1`). The loss is the per-frame velocity MSE averaged over the
+//! a frame is kept clean (`t_f = 1`). Optionally the first `clean_history` frames of every tube
+//! are always clean, as the history is at inference (an `[ours]` option; 0 is pure Diffusion
+//! Forcing). The loss is the per-frame velocity MSE averaged over the
 //! frames that were noised. Times, the clean mask and the noise derive from `(seed, step)`, so
 //! a resumed run draws exactly what the uninterrupted run drew.
 
@@ -24,6 +26,12 @@ pub struct DiffusionForcing {
     /// Probability that a frame is kept clean as context (default 0.1).
     #[serde(default = "default_clean_prob")]
     pub clean_prob: f32,
+    /// Leading frames of every tube that are always clean context and never a target
+    /// (default 0: every frame draws its own time, as Diffusion Forcing and FAR do). Setting it
+    /// to the rollout's history length trains every tube in the regime the rollout runs in,
+    /// which small models on short budgets learn much faster.
+    #[serde(default)]
+    pub clean_history: usize,
 }
 
 fn default_clean_prob() -> f32 {
@@ -35,6 +43,7 @@ impl Default for DiffusionForcing {
         Self {
             time_sampler: TimeSampler::default(),
             clean_prob: default_clean_prob(),
+            clean_history: 0,
         }
     }
 }
@@ -61,14 +70,22 @@ impl DiffusionForcing {
         step: u64,
     ) -> Result<(Tensor<1>, LossDraw), ForesightError> {
         let [b, f, l, c] = tube.dims();
+        if self.clean_history >= f {
+            return Err(ForesightError::Shape(format!(
+                "clean_history = {} leaves no target frame in a tube of {f} frames",
+                self.clean_history
+            )));
+        }
         let device = tube.device();
         let mut times = self
             .time_sampler
             .sample(&mut rng_for(seed, step, Stream::Time), b * f);
         let mut clean_rng = rng_for(seed, step, Stream::Context);
         let mut weights = vec![0f32; b * f];
-        for (t, w) in times.iter_mut().zip(&mut weights) {
-            if clean_rng.random::<f32>() < self.clean_prob {
+        for (i, (t, w)) in times.iter_mut().zip(&mut weights).enumerate() {
+            // Draw for every frame so the streams do not depend on `clean_history`.
+            let kept_clean = clean_rng.random::<f32>() < self.clean_prob;
+            if kept_clean || i % f < self.clean_history {
                 *t = 1.0;
             } else {
                 *w = 1.0;

@@ -196,8 +196,38 @@ fn objective_is_reproducible_and_ignores_clean_frames() {
         clean_prob: 1.0,
         ..objective
     };
-    let (z, draw) = all_clean.loss(&model, tube, 3, 17).unwrap();
+    let (z, draw) = all_clean.loss(&model, tube.clone(), 3, 17).unwrap();
     assert_eq!((draw.noised_frames, z.into_scalar::<f32>()), (0, 0.0));
+    // A clean history frame: frame 0 of every tube is context only, the later frames keep
+    // exactly the times they drew without it.
+    let with_history = DiffusionForcing {
+        clean_history: 1,
+        ..objective
+    };
+    let (_, draw_h) = with_history.loss(&model, tube.clone(), 3, 17).unwrap();
+    for (i, (t, t0)) in draw_h.times.iter().zip(&draw_a.times).enumerate() {
+        if i % 5 == 0 {
+            assert_eq!(*t, 1.0, "frame 0 of tube {} is not clean", i / 5);
+        } else {
+            assert_eq!(t, t0);
+        }
+    }
+    let noised_later = draw_a
+        .times
+        .iter()
+        .enumerate()
+        .filter(|(i, t)| i % 5 != 0 && **t < 1.0)
+        .count();
+    assert_eq!(draw_h.noised_frames, noised_later);
+    let all_history = DiffusionForcing {
+        clean_history: 5,
+        ..objective
+    };
+    let err = all_history
+        .loss(&model, tube, 3, 17)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("clean_history = 5"), "{err}");
 }
 
 #[test]

@@ -1,8 +1,8 @@
 //! oflow's training loops. Stage I ([`stage1`]) trains the foresight model on a latent cache:
 //! AdamW (weight decay 0 by default), linear warmup then cosine or constant LR, global
-//! gradient-norm clipping, gradient accumulation, atomic checkpoints every N steps, exact
-//! resume (model, optimizer state and every random draw), `metrics.jsonl`, and a stop with a
-//! clear message on a non-finite loss.
+//! gradient-norm clipping, gradient accumulation, an optional EMA of the weights ([`ema`]),
+//! atomic checkpoints every N steps, exact resume (model, EMA, optimizer state and every random
+//! draw), `metrics.jsonl`, and a stop with a clear message on a non-finite loss.
 //!
 //! What it does not do: parse argv, collect or encode data, or draw progress bars; callers
 //! (the `oflow` CLI, xtask) do that and pass an observer for progress.
@@ -17,6 +17,7 @@
 //! assert!(schedule.at(999) < 1e-6);
 //! ```
 
+pub mod ema;
 pub mod schedule;
 pub mod stage1;
 pub mod tubes;

@@ -3,7 +3,9 @@
 //! Run folder:
 //!
 //! ```text
-//! DIR/foresight.safetensors   weights + metadata (config, step, normalization, encoder, dataset)
+//! DIR/foresight.safetensors   weights + metadata (config, step, normalization, encoder, dataset);
+//!                             with `ema_decay` set, the averaged weights
+//! DIR/foresight_train.safetensors  the raw training weights (only with `ema_decay`), for --resume
 //! DIR/optimizer.bin           AdamW state (burn's optimizer record), for --resume
 //! DIR/trainer_state.json      step and the SHA-256 of the two files above
 //! DIR/metrics.jsonl           one line per optimizer step
@@ -30,15 +32,20 @@ use oflow_nn::params::stable_param_ids;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
+use crate::ema::Ema;
 use crate::schedule::{Decay, LrSchedule};
 use crate::tubes::TubeSampler;
 
 /// File names inside a run folder.
 pub const CHECKPOINT_FILE: &str = "foresight.safetensors";
+/// Raw training weights when an EMA is kept (the checkpoint then holds the average).
+pub const TRAIN_WEIGHTS_FILE: &str = "foresight_train.safetensors";
 /// Optimizer state file.
 pub const OPTIMIZER_FILE: &str = "optimizer.bin";
 /// Resume bookkeeping.
 pub const STATE_FILE: &str = "trainer_state.json";
+/// Checkpoint metadata key saying which weights a file holds (`ema 0.999`, or absent/raw).
+pub const KEY_WEIGHTS: &str = "oflow.weights";
 /// Per-step metrics.
 pub const METRICS_FILE: &str = "metrics.jsonl";
 
@@ -89,6 +96,11 @@ pub struct TrainSettings {
     /// Write a checkpoint every N steps (and at the end).
     #[serde(default = "d_checkpoint_every")]
     pub checkpoint_every: u64,
+    /// Keep an exponential moving average of the weights with this decay (e.g. 0.999; absent:
+    /// none). The checkpoint then holds the average, which evaluation and the policy load,
+    /// and the raw weights go to `foresight_train.safetensors` for resuming.
+    #[serde(default)]
+    pub ema_decay: Option<f64>,
 }
 
 fn d_tube_frames() -> usize {
@@ -173,6 +185,9 @@ struct TrainerState {
     step: u64,
     checkpoint_sha256: String,
     optimizer_sha256: String,
+    /// Present when an EMA is kept: the hash of the raw weights file.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    train_weights_sha256: Option<String>,
 }
 
 struct SquaredNorm<'a> {
@@ -261,18 +276,30 @@ impl Run<'_> {
     fn save(
         &self,
         model: &Foresight,
+        ema: Option<&Ema<Foresight>>,
         optim: &ModuleOptimizer,
         step: u64,
     ) -> Result<(), TrainError> {
         let mut metadata = self.metadata.clone();
         metadata.insert("oflow.step".into(), step.to_string());
-        let weights = checkpoint::to_bytes(model, &metadata)?;
+        let (weights, train_weights) = match ema {
+            Some(ema) => {
+                metadata.insert(KEY_WEIGHTS.into(), format!("ema {}", ema.decay()));
+                let averaged = checkpoint::to_bytes(ema.shadow(), &metadata)?;
+                metadata.insert(KEY_WEIGHTS.into(), "raw training weights".into());
+                (averaged, Some(checkpoint::to_bytes(model, &metadata)?))
+            }
+            None => (checkpoint::to_bytes(model, &metadata)?, None),
+        };
         let state = optim
             .into_bytes()
             .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
         let ckpt = self.dir.join(CHECKPOINT_FILE);
         let opt = self.dir.join(OPTIMIZER_FILE);
         write_atomic(&ckpt, &weights)?;
+        if let Some(raw) = &train_weights {
+            write_atomic(&self.dir.join(TRAIN_WEIGHTS_FILE), raw)?;
+        }
         write_atomic(&opt, &state)?;
         // Written last: a crash between the writes leaves hashes that do not match, and resume
         // refuses instead of pairing weights with another step's optimizer state.
@@ -280,6 +307,7 @@ impl Run<'_> {
             step,
             checkpoint_sha256: sha256_bytes(&weights),
             optimizer_sha256: sha256_bytes(&state),
+            train_weights_sha256: train_weights.as_deref().map(sha256_bytes),
         };
         write_atomic(
             &self.dir.join(STATE_FILE),
@@ -290,8 +318,12 @@ impl Run<'_> {
         Ok(())
     }
 
-    /// Load the checkpoint and optimizer state for resuming; returns the step.
-    fn restore(&self, device: &Device) -> Result<(Foresight, ModuleOptimizer, u64), TrainError> {
+    /// Load the checkpoint, EMA and optimizer state for resuming; returns the step.
+    #[allow(clippy::type_complexity)]
+    fn restore(
+        &self,
+        device: &Device,
+    ) -> Result<(Foresight, Option<Ema<Foresight>>, ModuleOptimizer, u64), TrainError> {
         let state_path = self.dir.join(STATE_FILE);
         let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
             path: state_path.clone(),
@@ -316,7 +348,7 @@ impl Run<'_> {
                 state_path.display()
             )));
         }
-        let (model, metadata) = checkpoint::load(&ckpt, device)?;
+        let (saved_model, metadata) = checkpoint::load(&ckpt, device)?;
         let saved: serde_json::Value = serde_json::from_str(&metadata[KEY_CONFIG])
             .map_err(|e| TrainError::Resume(format!("{}: {KEY_CONFIG}: {e}", ckpt.display())))?;
         let now: serde_json::Value =
@@ -343,7 +375,27 @@ impl Run<'_> {
         let optim = optimizer(&self.config.train)
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(optim_bytes))
             .map_err(|e| TrainError::Resume(format!("{}: {e:?}", opt.display())))?;
-        Ok((stable_param_ids(model), optim, state.step))
+        let (model, ema) = match self.config.train.ema_decay {
+            None => (saved_model, None),
+            Some(decay) => {
+                let raw_path = self.dir.join(TRAIN_WEIGHTS_FILE);
+                let raw = std::fs::read(&raw_path).map_err(io(&raw_path))?;
+                if state.train_weights_sha256.as_deref() != Some(sha256_bytes(&raw).as_str()) {
+                    return Err(TrainError::Resume(format!(
+                        "{} does not belong to step {} recorded in {}",
+                        raw_path.display(),
+                        state.step,
+                        state_path.display()
+                    )));
+                }
+                let (raw_model, _) = checkpoint::load(&raw_path, device)?;
+                (
+                    raw_model,
+                    Some(Ema::from_shadow(stable_param_ids(saved_model), decay)),
+                )
+            }
+        };
+        Ok((stable_param_ids(model), ema, optim, state.step))
     }
 }
 
@@ -379,6 +431,19 @@ pub fn train_foresight(
         return Err(TrainError::Config(
             "train.steps, batch_size, accumulation and checkpoint_every must be positive".into(),
         ));
+    }
+    if let Some(decay) = t.ema_decay
+        && !(0.0..1.0).contains(&decay)
+    {
+        return Err(TrainError::Config(format!(
+            "train.ema_decay = {decay}: expected a value in [0, 1), e.g. 0.999"
+        )));
+    }
+    if config.objective.clean_history >= t.tube_frames {
+        return Err(TrainError::Config(format!(
+            "objective.clean_history = {} must be below train.tube_frames = {}: a tube needs at least one target frame",
+            config.objective.clean_history, t.tube_frames
+        )));
     }
     let m = cache.manifest();
     if m.dim != config.model.latent_dim || m.grid != config.model.grid {
@@ -432,10 +497,10 @@ pub fn train_foresight(
     };
     let train_device = device.clone().autodiff();
     let metrics_path = dir.join(METRICS_FILE);
-    let (mut model, mut optim, start) = if options.resume {
-        let (model, optim, step) = run.restore(&train_device)?;
+    let (mut model, mut ema, mut optim, start) = if options.resume {
+        let (model, ema, optim, step) = run.restore(&train_device)?;
         truncate_metrics(&metrics_path, step)?;
-        (model, optim, step)
+        (model, ema, optim, step)
     } else {
         if dir.join(STATE_FILE).exists() {
             return Err(TrainError::Config(format!(
@@ -445,7 +510,8 @@ pub fn train_foresight(
         }
         let model = stable_param_ids(config.model.init_seeded(t.seed, &train_device)?);
         let _ = std::fs::remove_file(&metrics_path);
-        (model, optimizer(t), 0)
+        let ema = t.ema_decay.map(|decay| Ema::new(&model, decay));
+        (model, ema, optimizer(t), 0)
     };
     let schedule = LrSchedule {
         lr: t.lr,
@@ -493,6 +559,9 @@ pub fn train_foresight(
         let mut grads = accumulator.grads();
         let grad_norm = average_and_clip(&model, &mut grads, t.accumulation, t.grad_clip);
         model = optim.step(lr, model, grads);
+        if let Some(ema) = &mut ema {
+            ema.update(&model);
+        }
         completed = step + 1;
         last_loss = loss_sum / t.accumulation as f64;
         let report = StepReport {
@@ -513,7 +582,7 @@ pub fn train_foresight(
         observer(&report);
         let stop = options.stop_after.is_some_and(|s| completed >= s);
         if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
-            run.save(&model, &optim, completed)?;
+            run.save(&model, ema.as_ref(), &optim, completed)?;
             saved = Some(completed);
         }
         if stop {

@@ -98,6 +98,7 @@ fn config(steps: u64) -> ForesightTrainConfig {
             accumulation: 2,
             seed: 3,
             checkpoint_every: 4,
+            ema_decay: None,
         },
     }
 }
@@ -123,9 +124,72 @@ fn run(
 
 #[test]
 fn resumed_run_reproduces_the_uninterrupted_loss_curve() {
+    resume_reproduces(None);
+}
+
+#[test]
+fn ema_runs_save_the_average_and_resume_exactly() {
+    let tmp = resume_reproduces(Some(0.5));
+    let read = |dir: &str, file: &str| {
+        let path = tmp.path().join(dir).join(file);
+        let meta = oflow_foresight::checkpoint::read_metadata(&path).unwrap();
+        let (model, _) = oflow_foresight::checkpoint::load(&path, &Device::flex()).unwrap();
+        let w: Vec<f32> = model.blocks[0]
+            .attn
+            .qkv
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        (meta, w)
+    };
+    let (meta, averaged) = read("split", "foresight.safetensors");
+    assert_eq!(meta["oflow.weights"], "ema 0.5");
+    let (raw_meta, raw) = read("split", "foresight_train.safetensors");
+    assert_eq!(raw_meta["oflow.weights"], "raw training weights");
+    assert_ne!(
+        averaged, raw,
+        "the average must differ from the last weights"
+    );
+    // The resumed average equals the uninterrupted one.
+    let (_, whole) = read("whole", "foresight.safetensors");
+    let diff = whole
+        .iter()
+        .zip(&averaged)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(diff <= 1e-6, "EMA after resume differs by {diff}");
+    // A corrupted raw-weights file is refused on resume.
+    let mut c = config(12);
+    c.train.ema_decay = Some(0.5);
+    std::fs::write(
+        tmp.path().join("split/foresight_train.safetensors"),
+        b"junk",
+    )
+    .unwrap();
+    let cache = LatentCache::open(&tmp.path().join("latents")).unwrap();
+    let err = run(
+        &c,
+        &cache,
+        &tmp.path().join("split"),
+        RunOptions {
+            resume: true,
+            stop_after: None,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("foresight_train.safetensors"), "{err}");
+}
+
+/// Train 12 steps straight and 8 + 4 with a resume; the loss curves must agree. Returns the
+/// folder holding `whole/`, `split/` and the cache `latents/`.
+fn resume_reproduces(ema_decay: Option<f64>) -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();
     let cache = cache(tmp.path(), 12);
-    let config = config(12);
+    let mut config = config(12);
+    config.train.ema_decay = ema_decay;
     let whole = run(
         &config,
         &cache,
@@ -176,6 +240,7 @@ fn resumed_run_reproduces_the_uninterrupted_loss_curve() {
     assert!(meta["oflow.encoder"].contains("not DINOv2"));
     assert!(meta["oflow.normalization"].contains("mean"));
     assert!(meta["oflow.config"].contains("\"cache\":\"test\""));
+    tmp
 }
 
 #[test]

@@ -106,6 +106,36 @@ impl SeededInit {
     pub fn ones(&mut self, d: usize, device: &Device) -> Param<Tensor<1>> {
         self.param([d], Fill::Constant(1.0), device)
     }
+
+    /// A parameter of any shape drawn from `N(0, std²)` (embedding tables, per-embodiment
+    /// weights).
+    pub fn normal<const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        std: f32,
+        device: &Device,
+    ) -> Param<Tensor<D>> {
+        self.param(shape, Fill::Normal(std), device)
+    }
+
+    /// A parameter of any shape drawn from `U(−bound, bound)`.
+    pub fn uniform<const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        bound: f32,
+        device: &Device,
+    ) -> Param<Tensor<D>> {
+        self.param(shape, Fill::Uniform(bound), device)
+    }
+
+    /// A parameter of any shape filled with zeros.
+    pub fn zeros<const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Param<Tensor<D>> {
+        self.param(shape, Fill::Constant(0.0), device)
+    }
 }
 
 #[cfg(test)]

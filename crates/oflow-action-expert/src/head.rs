@@ -540,6 +540,40 @@ impl ActionHead {
         Ok(Some(objects.tokens.clone() + added.unsqueeze_dim::<3>(0)))
     }
 
+    /// The training loss: the velocity MSE over the real action entries,
+    /// `Σ (v(x_t, t) − (a − ε))² · mask / Σ mask` with `x_t = (1 − t)·ε + t·a` (the project's
+    /// convention, GR00T's too). Times come from the caller (GR00T samples
+    /// `t = (0.999 − u)/0.999`, `u ~ Beta(1.5, 1)`: `oflow_nn::TimeSampler::gr00t()`).
+    ///
+    /// # Shapes
+    /// `actions`, `mask`, `noise`: `[B, H, A]`, `t`: one per sample → `[1]`.
+    pub fn loss(
+        &self,
+        actions: Tensor<3>,
+        mask: Tensor<3>,
+        noise: Tensor<3>,
+        t: &[f32],
+        cond: &Conditioning,
+    ) -> Result<Tensor<1>, ActionExpertError> {
+        let [b, h, a] = actions.dims();
+        if mask.dims() != [b, h, a] || noise.dims() != [b, h, a] || t.len() != b {
+            return Err(ActionExpertError::Shape(format!(
+                "actions [{b}, {h}, {a}], mask {:?}, noise {:?} and {} times: expected equal shapes and one time per sample",
+                mask.dims(),
+                noise.dims(),
+                t.len()
+            )));
+        }
+        let device = actions.device();
+        let times = Tensor::<3>::from_data(TensorData::new(t.to_vec(), [b, 1, 1]), &device);
+        let noisy = noise.clone() + (actions.clone() - noise.clone()) * times;
+        let target = actions - noise;
+        let buckets: Vec<i64> = t.iter().map(|t| self.bucket(*t)).collect();
+        let v = self.velocity(noisy, &buckets, cond)?;
+        let total = mask.clone().sum().clamp_min(1e-12);
+        Ok(((v - target).square() * mask).sum() / total)
+    }
+
     /// GR00T's sampler: `N` Euler steps from `noise` at buckets `⌊k/N · 1000⌋`.
     ///
     /// # Shapes

@@ -129,6 +129,21 @@ fn velocity_and_sampling_match_lerobot() {
         "4-step sample differs from LeRobot's get_action by {d}"
     );
 
+    // The training loss on the fixture's action, noise, time and mask.
+    let loss = head
+        .loss(
+            io.tensor3("action", &device),
+            io.tensor3("action_mask", &device),
+            io.tensor3("noise", &device),
+            &t,
+            &cond,
+        )
+        .unwrap()
+        .into_scalar::<f32>();
+    let reference = io.floats("loss").1[0];
+    println!("loss: {loss} vs {reference}");
+    assert!((loss - reference).abs() < 1e-4 * reference.abs().max(1.0));
+
     // Honouring the padding mask (ours) is a different computation.
     let mask = io.ints("vl_attention_mask");
     let mask = Tensor::<2, Bool>::from_data(
@@ -203,6 +218,43 @@ fn object_branch_at_init_leaves_the_head_unchanged() {
 }
 
 #[test]
+fn published_key_names_with_prefix_and_backbone_load() {
+    // A checkpoint laid out as GR00T-N1.5 publishes it: `action_head.` prefix, backbone keys
+    // alongside (ignored).
+    let bytes = std::fs::read(fixture("weights.safetensors")).unwrap();
+    let file = SafeTensors::deserialize(&bytes).unwrap();
+    let mut renamed: Vec<(String, safetensors::tensor::TensorView)> = file
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| (format!("action_head.{name}"), view))
+        .collect();
+    let extra = vec![0u8; 16];
+    renamed.push((
+        "backbone.eagle_model.dummy".into(),
+        safetensors::tensor::TensorView::new(Dtype::F32, vec![4], &extra).unwrap(),
+    ));
+    let dir = std::env::temp_dir().join(format!("oflow-gr00t-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.safetensors");
+    std::fs::write(&path, safetensors::serialize(renamed, None).unwrap()).unwrap();
+    let device = Device::flex();
+    let published = load_gr00t(&config(), &path, &device).unwrap();
+    let plain = load_gr00t(&config(), &fixture("weights.safetensors"), &device).unwrap();
+    let w = |h: &oflow_action_expert::ActionHead| -> Vec<f32> {
+        h.model.transformer_blocks[1]
+            .attn1
+            .to_k
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec()
+            .unwrap()
+    };
+    assert_eq!(w(&published), w(&plain));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn wrong_checkpoints_are_refused_by_name() {
     let device = Device::flex();
     let wider = ActionHeadConfig {
@@ -220,4 +272,29 @@ fn wrong_checkpoints_are_refused_by_name() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("no/such.safetensors"), "{err}");
+}
+
+#[test]
+fn gr00t_n15_config_has_the_published_parameter_count() {
+    // Shapes of the 314 published action-head tensors (`n1_5_action_head_keys.json`).
+    let text = std::fs::read_to_string(fixture("n1_5_action_head_keys.json")).unwrap();
+    let keys: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&text).unwrap();
+    let published: usize = keys
+        .values()
+        .map(|shape| {
+            shape
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap() as usize)
+                .product::<usize>()
+        })
+        .sum();
+    assert_eq!(keys.len(), 314);
+    // Parameters are created lazily, so counting them allocates nothing.
+    let head = ActionHeadConfig::gr00t_n15()
+        .init(0, &Device::flex())
+        .unwrap();
+    assert_eq!(burn::module::Module::num_params(&head), published);
+    assert_eq!(published, 1_068_806_144);
 }

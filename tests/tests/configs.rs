@@ -3,7 +3,7 @@
 
 use burn::module::Module;
 use burn::tensor::Device;
-use oflow_foresight::ForesightConfig;
+use oflow_foresight::{DiffusionForcing, ForesightConfig};
 use oflow_trainer::TrainSettings;
 
 fn section<T: serde::de::DeserializeOwned>(file: &str, key: &str) -> T {
@@ -25,6 +25,12 @@ fn stage1_configs_parse_and_validate() {
         model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
         let train: TrainSettings = section(file, "train");
         assert!(train.steps > 0 && train.tube_frames >= 2, "{file}");
+        let objective: DiffusionForcing = section(file, "objective");
+        assert!(objective.clean_history < train.tube_frames, "{file}");
+        assert!(
+            train.ema_decay.is_none_or(|d| (0.0..1.0).contains(&d)),
+            "{file}"
+        );
     }
 }
 

@@ -30,7 +30,7 @@ enum FactorizeSub {
 
 #[derive(Args)]
 struct FactorizeArgs {
-    /// Safetensors file holding the features [B, L, d] (f32, f16, bf16 or f64).
+    /// Safetensors file holding the features `[B, L, d]` (f32, f16, bf16 or f64).
     #[arg(long, required = true)]
     features: Option<PathBuf>,
     /// Name of the features tensor in that file.
@@ -48,8 +48,8 @@ struct FactorizeArgs {
     /// Seed of the k-means++ draws.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Output safetensors file: centroids_k{K} [B, K, d], assignments_k{K} [B, L],
-    /// inertia_k{K} [B], sizes_k{K} [B, K].
+    /// Output safetensors file: `centroids_k{K}` `[B, K, d]`, `assignments_k{K}` `[B, L]`,
+    /// `inertia_k{K}` `[B]`, `sizes_k{K}` `[B, K]`.
     #[arg(long, required = true)]
     out: Option<PathBuf>,
     /// Replace an existing output file (only once the new one is complete).

@@ -440,7 +440,7 @@ struct Loaded {
     encoder: ImageEncoder,
     mean: Vec<f32>,
     std: Vec<f32>,
-    /// Which weights the file holds: "raw" or "ema <decay>".
+    /// Which weights the file holds: `raw` or `ema DECAY`.
     weights: String,
 }
 

@@ -1,0 +1,59 @@
+//! Vision-language tokens ψ for the action expert, from a frozen backbone.
+//!
+//! OFlow (like GR00T) conditions its action head on features of a frozen vision-language
+//! model (Eagle 2.5 in the paper). This crate offers the two interfaces the rest of the
+//! project needs:
+//!
+//! - [`StandIn`], the embedded default when no VL backbone is available: the current frame's
+//!   image-encoder patch tokens average-pooled to a `pool × pool` grid and projected to the
+//!   backbone width by a frozen seeded projection, followed by one token per instruction word
+//!   from a frozen hashed embedding table. It is **not** a language model: it tells
+//!   instructions apart by their words only, so results on language perturbations measure
+//!   this stand-in, not Eagle.
+//! - [`Precomputed`], tokens computed elsewhere (e.g. by Eagle 2.5 in Python) and stored as
+//!   safetensors: `vl_tokens` `[N, T, V]` (f32) and `vl_mask` `[N, T]` (u8, 1 = real token),
+//!   one row per dataset frame.
+//!
+//! Both are frozen: nothing here has trainable parameters. What it does not do: run Eagle,
+//! tokenize like a real tokenizer, or cache tokens per dataset (callers do).
+//!
+//! # Example
+//!
+//! ```
+//! use burn::tensor::{Device, Distribution, Tensor};
+//! use oflow_vl::{StandIn, StandInConfig};
+//!
+//! let device = Device::flex();
+//! let config = StandInConfig { width: 32, encoder_dim: 8, max_words: 4, ..Default::default() };
+//! let vl = StandIn::new(config, &device);
+//! // Two frames of 8×8 patch tokens of width 8.
+//! let patches = Tensor::<3>::random([2, 64, 8], Distribution::Normal(0.0, 1.0), &device);
+//! let out = vl.encode(patches, [8, 8], &["pick the red block", "push it"]).unwrap();
+//! // 4×4 pooled image tokens + up to `max_words` word tokens.
+//! assert_eq!(out.tokens.dims(), [2, 16 + 4, 32]);
+//! assert_eq!(out.mask.dims(), [2, 20]);
+//! ```
+
+mod precomputed;
+mod stand_in;
+
+pub use precomputed::Precomputed;
+pub use stand_in::{StandIn, StandInConfig, VlTokens, words};
+
+use std::path::PathBuf;
+
+/// What can go wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum VlError {
+    /// Inputs of the wrong shape.
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    /// A token file that is missing, unreadable or malformed.
+    #[error("{path}: {message}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        message: String,
+    },
+}

@@ -1,0 +1,291 @@
+//! The frozen stand-in backbone: pooled image tokens + hashed instruction words.
+
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use crate::VlError;
+
+/// FNV-1a: stable across platforms and releases (unlike `DefaultHasher`), so a word maps to
+/// the same table row everywhere.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Settings of the stand-in (all frozen; `seed` fixes the projection and the word table).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StandInConfig {
+    /// Output width, the action head's `backbone_embedding_dim` (default 2048, GR00T's).
+    #[serde(default = "d_width")]
+    pub width: usize,
+    /// Width of the image encoder's patch tokens (default 768, DINOv2-B).
+    #[serde(default = "d_encoder_dim")]
+    pub encoder_dim: usize,
+    /// Image tokens per side after average pooling (default 4: 16 image tokens).
+    #[serde(default = "d_pool")]
+    pub pool: usize,
+    /// Word tokens per instruction (longer ones are cut, shorter ones masked; default 16).
+    #[serde(default = "d_max_words")]
+    pub max_words: usize,
+    /// Hash buckets of the word table (default 4096).
+    #[serde(default = "d_buckets")]
+    pub buckets: usize,
+    /// Seed of the frozen projection and word table.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn d_width() -> usize {
+    2048
+}
+fn d_encoder_dim() -> usize {
+    768
+}
+fn d_pool() -> usize {
+    4
+}
+fn d_max_words() -> usize {
+    16
+}
+fn d_buckets() -> usize {
+    4096
+}
+
+impl Default for StandInConfig {
+    fn default() -> Self {
+        Self {
+            width: d_width(),
+            encoder_dim: d_encoder_dim(),
+            pool: d_pool(),
+            max_words: d_max_words(),
+            buckets: d_buckets(),
+            seed: 0,
+        }
+    }
+}
+
+/// Tokens for the action head.
+#[derive(Debug, Clone)]
+pub struct VlTokens {
+    /// `[B, T, width]`.
+    pub tokens: Tensor<3>,
+    /// `[B, T]`, true for real tokens (padding words are false).
+    pub mask: Tensor<2, Bool>,
+}
+
+/// The frozen stand-in.
+#[derive(Debug, Clone)]
+pub struct StandIn {
+    config: StandInConfig,
+    /// `[encoder_dim, width]`, `N(0, 1/encoder_dim)`.
+    projection: Tensor<2>,
+    /// `[buckets, width]`, `N(0, 1)`.
+    words: Tensor<2>,
+}
+
+/// Lower-cased alphanumeric words of an instruction.
+pub fn words(instruction: &str) -> Vec<String> {
+    instruction
+        .split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .map(|w| w.to_lowercase())
+        .collect()
+}
+
+impl StandIn {
+    /// Build the frozen tables for `config`.
+    pub fn new(config: StandInConfig, device: &Device) -> Self {
+        let mut init = oflow_nn::init::SeededInit::new(config.seed);
+        let projection = init
+            .normal(
+                [config.encoder_dim, config.width],
+                1.0 / (config.encoder_dim as f32).sqrt(),
+                device,
+            )
+            .val();
+        let words = init
+            .normal([config.buckets, config.width], 1.0, device)
+            .val();
+        Self {
+            config,
+            projection,
+            words,
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &StandInConfig {
+        &self.config
+    }
+
+    /// Tokens per sample: `pool² + max_words`.
+    pub fn tokens_per_sample(&self) -> usize {
+        self.config.pool * self.config.pool + self.config.max_words
+    }
+
+    /// ψ for a batch of frames and their instructions.
+    ///
+    /// # Shapes
+    /// `patches`: `[B, rows·cols, encoder_dim]` over a `grid = [rows, cols]` patch grid whose
+    /// sides are multiples of `pool` → tokens `[B, pool² + max_words, width]`.
+    pub fn encode(
+        &self,
+        patches: Tensor<3>,
+        grid: [usize; 2],
+        instructions: &[&str],
+    ) -> Result<VlTokens, VlError> {
+        let [b, l, d] = patches.dims();
+        let (p, c) = (self.config.pool, &self.config);
+        let [rows, cols] = grid;
+        if d != c.encoder_dim
+            || l != rows * cols
+            || rows % p != 0
+            || cols % p != 0
+            || instructions.len() != b
+        {
+            return Err(VlError::Shape(format!(
+                "patches [{b}, {l}, {d}] on a {rows}x{cols} grid with {} instructions: expected width {}, \
+                 rows·cols tokens, sides divisible by pool = {p}, one instruction per frame",
+                instructions.len(),
+                c.encoder_dim
+            )));
+        }
+        let device = patches.device();
+        let (bh, bw) = (rows / p, cols / p);
+        let pooled = patches
+            .reshape([b, p, bh, p, bw, d])
+            .mean_dim(4)
+            .mean_dim(2)
+            .reshape([b, p * p, d]);
+        let image = pooled.matmul(
+            self.projection
+                .clone()
+                .unsqueeze_dim::<3>(0)
+                .expand([b, d, c.width]),
+        );
+
+        let t = p * p + c.max_words;
+        let mut ids = Vec::with_capacity(b * c.max_words);
+        let mut real = Vec::with_capacity(b * t);
+        let mut keep = Vec::with_capacity(b * c.max_words);
+        for text in instructions {
+            let w = words(text);
+            real.extend(std::iter::repeat_n(true, p * p));
+            for slot in 0..c.max_words {
+                let word = w.get(slot);
+                ids.push(word.map_or(0, |w| (fnv1a(w.as_bytes()) % c.buckets as u64) as i64));
+                real.push(word.is_some());
+                keep.push(if word.is_some() { 1.0f32 } else { 0.0 });
+            }
+        }
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(ids, [b * c.max_words]), &device);
+        // Empty word slots are zeroed as well as masked, so they carry nothing either way.
+        let keep = Tensor::<3>::from_data(TensorData::new(keep, [b, c.max_words, 1]), &device);
+        let word_tokens = self
+            .words
+            .clone()
+            .select(0, ids)
+            .reshape([b, c.max_words, c.width])
+            * keep;
+        let tokens = Tensor::cat(vec![image, word_tokens], 1);
+        let mask = Tensor::<2, Bool>::from_data(TensorData::new(real, [b, t]), &device);
+        Ok(VlTokens { tokens, mask })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn small() -> StandInConfig {
+        StandInConfig {
+            width: 16,
+            encoder_dim: 4,
+            pool: 2,
+            max_words: 3,
+            buckets: 64,
+            seed: 1,
+        }
+    }
+
+    #[test]
+    fn pools_patches_and_hashes_words() {
+        let device = Device::flex();
+        let vl = StandIn::new(small(), &device);
+        // A 4×4 grid whose top-left 2×2 block is ones, the rest zeros.
+        let mut data = vec![0f32; 16 * 4];
+        for (r, c) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+            for j in 0..4 {
+                data[(r * 4 + c) * 4 + j] = 1.0;
+            }
+        }
+        let patches = Tensor::<3>::from_data(TensorData::new(data, [1, 16, 4]), &device);
+        let out = vl
+            .encode(patches, [4, 4], &["Pick the RED block!"])
+            .unwrap();
+        assert_eq!(out.tokens.dims(), [1, 7, 16]);
+        let tokens: Vec<f32> = out.tokens.clone().into_data().try_to_vec().unwrap();
+        // Pooled token 0 is the projection of ones; tokens 1..3 pool zeros.
+        let ones = vl
+            .projection
+            .clone()
+            .sum_dim(0)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for (a, b) in tokens[..16].iter().zip(&ones) {
+            assert!((a - b).abs() < 1e-5);
+        }
+        assert!(tokens[16..64].iter().all(|v| *v == 0.0));
+        let mask: Vec<bool> = out.mask.into_data().try_to_vec().unwrap();
+        assert_eq!(mask, vec![true; 7], "three words fill the three slots");
+        // Same words, same tokens; case and punctuation do not matter; words are cut at max_words.
+        let again = vl
+            .encode(
+                Tensor::zeros([1, 16, 4], &device),
+                [4, 4],
+                &["pick THE red"],
+            )
+            .unwrap();
+        let again: Vec<f32> = again.tokens.into_data().try_to_vec().unwrap();
+        assert_eq!(&again[64..], &tokens[64..]);
+        assert_eq!(
+            words("Pick the RED block!"),
+            ["pick", "the", "red", "block"]
+        );
+    }
+
+    #[test]
+    fn short_instructions_are_masked_and_zeroed() {
+        let device = Device::flex();
+        let vl = StandIn::new(small(), &device);
+        let patches = Tensor::<3>::random([2, 16, 4], Distribution::Normal(0.0, 1.0), &device);
+        let out = vl
+            .encode(patches, [4, 4], &["push", "open the drawer"])
+            .unwrap();
+        let mask: Vec<bool> = out.mask.into_data().try_to_vec().unwrap();
+        assert_eq!(&mask[..7], &[true, true, true, true, true, false, false]);
+        assert_eq!(&mask[7..], &[true; 7]);
+        let tokens: Vec<f32> = out.tokens.into_data().try_to_vec().unwrap();
+        assert!(tokens[5 * 16..7 * 16].iter().all(|v| *v == 0.0));
+        let err = vl
+            .encode(Tensor::zeros([1, 9, 4], &device), [3, 3], &["x"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("pool = 2"), "{err}");
+    }
+
+    #[test]
+    fn tables_depend_only_on_the_seed() {
+        let device = Device::flex();
+        let a = StandIn::new(small(), &device);
+        let b = StandIn::new(small(), &device);
+        let c = StandIn::new(StandInConfig { seed: 2, ..small() }, &device);
+        let v = |s: &StandIn| s.words.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(v(&a), v(&b));
+        assert_ne!(v(&a), v(&c));
+    }
+}

@@ -371,16 +371,35 @@ fn encode_dataset_with_both_encoders_and_inspect_the_caches() {
     );
 }
 
-#[test]
-fn encoder_pca_maps_are_deterministic_figures() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let dir = tempfile::tempdir().unwrap();
-    let frame = dir.path().join("frame.png");
+/// Run a figure command twice (`--out` a.png, then b.png): both runs must succeed, print
+/// `expect` on stderr and write the same bytes. Returns the decoded figure.
+fn figure_twice(dir: &std::path::Path, args: &[&str], expect: &str) -> oflow_data::RgbImage {
+    let mut figures = Vec::new();
+    for name in ["a.png", "b.png"] {
+        let out = dir.join(name);
+        let mut full = args.to_vec();
+        full.extend(["--out", out.to_str().unwrap()]);
+        let run = oflow(&full);
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(run.status.success(), "{stderr}");
+        assert!(stderr.contains(expect), "{stderr}");
+        figures.push(std::fs::read(&out).unwrap());
+    }
+    assert_eq!(
+        figures[0], figures[1],
+        "same inputs must give the same figure"
+    );
+    oflow_data::decode_png(&figures[0]).unwrap()
+}
+
+/// One rendered simulator frame of `task` as `dir/frame.png`.
+fn render_frame(dir: &std::path::Path, task: &str) -> std::path::PathBuf {
+    let frame = dir.join("frame.png");
     let run = oflow(&[
         "sim",
         "render",
         "--task",
-        "pick-place",
+        task,
         "--frames",
         "1",
         "--out",
@@ -391,32 +410,29 @@ fn encoder_pca_maps_are_deterministic_figures() {
         "{}",
         String::from_utf8_lossy(&run.stderr)
     );
-    let mut figures = Vec::new();
-    for name in ["a.png", "b.png"] {
-        let out = dir.path().join(name);
-        let run = oflow(&[
+    frame
+}
+
+#[test]
+fn encoder_pca_maps_are_deterministic_figures() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let frame = render_frame(dir.path(), "pick-place");
+    let encoder = root.join("configs/encoders/dinov2-tiny-fixture.toml");
+    let frame_s = frame.to_str().unwrap();
+    let image = figure_twice(
+        dir.path(),
+        &[
             "encoder",
             "pca",
             "--encoder",
-            root.join("configs/encoders/dinov2-tiny-fixture.toml")
-                .to_str()
-                .unwrap(),
+            encoder.to_str().unwrap(),
             "--image",
-            frame.to_str().unwrap(),
-            frame.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        let stderr = String::from_utf8_lossy(&run.stderr);
-        assert!(run.status.success(), "{stderr}");
-        assert!(stderr.contains("explained variance"), "{stderr}");
-        figures.push(std::fs::read(&out).unwrap());
-    }
-    assert_eq!(
-        figures[0], figures[1],
-        "same inputs must give the same figure"
+            frame_s,
+            frame_s,
+        ],
+        "explained variance",
     );
-    let image = oflow_data::decode_png(&figures[0]).unwrap();
     // Two rows of [112 px view | 8x8 map upscaled to 112 px] with 4 px gaps.
     assert_eq!(
         (image.width, image.height),
@@ -545,43 +561,32 @@ fn train_foresight_then_evaluate_against_baselines() {
     assert_eq!(report["weights"], "ema 0.9");
     assert!(run_dir.join("foresight_train.safetensors").exists());
     // The paper's T ablation: --steps overrides the checkpoint's Euler steps.
-    let one_step = ok_json(&[
-        "foresight",
-        "eval",
-        "--checkpoint",
-        checkpoint.to_str().unwrap(),
-        "--dataset",
-        run_dir.join("data").to_str().unwrap(),
-        "--steps",
-        "1",
-        "--json",
-    ]);
+    let (ckpt, data) = (checkpoint.to_str().unwrap(), run_dir.join("data"));
+    let data = data.to_str().unwrap();
+    let on_run = |command: &'static str, extra: &[&'static str]| {
+        let mut args = vec![
+            "foresight",
+            command,
+            "--checkpoint",
+            ckpt,
+            "--dataset",
+            data,
+        ];
+        args.extend_from_slice(extra);
+        args
+    };
+    let one_step = ok_json(&on_run("eval", &["--steps", "1", "--json"]));
     assert_eq!(one_step["rollout"]["steps"], 1);
     assert_eq!(one_step["copy_last_mse"], report["copy_last_mse"]);
-    let err = err_line(&[
-        "foresight",
-        "eval",
-        "--checkpoint",
-        checkpoint.to_str().unwrap(),
-        "--dataset",
-        run_dir.join("data").to_str().unwrap(),
-        "--steps",
-        "0",
-    ]);
+    let err = err_line(&on_run("eval", &["--steps", "0"]));
     assert!(err.contains("--steps 0"), "{err}");
 
     // The figure: 3 rows (frames, PCA of truth, PCA of prediction) of M + 1 = 3 panels.
     let figure = dir.path().join("viz.png");
-    let out = oflow(&[
-        "foresight",
-        "viz",
-        "--checkpoint",
-        checkpoint.to_str().unwrap(),
-        "--dataset",
-        run_dir.join("data").to_str().unwrap(),
-        "--out",
-        figure.to_str().unwrap(),
-    ]);
+    let figure_s = figure.to_str().unwrap().to_string();
+    let mut viz = on_run("viz", &[]);
+    viz.extend(["--out", figure_s.as_str()]);
+    let out = oflow(&viz);
     assert!(
         out.status.success(),
         "{}",
@@ -592,18 +597,9 @@ fn train_foresight_then_evaluate_against_baselines() {
         (image.width, image.height),
         (4 + 3 * (56 + 4), 4 + 3 * (56 + 4))
     );
-    let err = err_line(&[
-        "foresight",
-        "viz",
-        "--checkpoint",
-        checkpoint.to_str().unwrap(),
-        "--dataset",
-        run_dir.join("data").to_str().unwrap(),
-        "--start",
-        "1000",
-        "--out",
-        figure.to_str().unwrap(),
-    ]);
+    let mut late = on_run("viz", &["--start", "1000"]);
+    late.extend(["--out", figure_s.as_str()]);
+    let err = err_line(&late);
     assert!(err.contains("--start"), "{err}");
 
     // Bad checkpoints and configs fail with one line naming the file.
@@ -769,49 +765,22 @@ fn factorize_writes_every_level_and_refuses_bad_features() {
 fn factorize_viz_draws_one_panel_per_k() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let dir = tempfile::tempdir().unwrap();
-    let frame = dir.path().join("frame.png");
-    let run = oflow(&[
-        "sim",
-        "render",
-        "--task",
-        "conveyor-pick",
-        "--frames",
-        "1",
-        "--out",
-        frame.to_str().unwrap(),
-    ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let mut figures = Vec::new();
-    for name in ["a.png", "b.png"] {
-        let out = dir.path().join(name);
-        let run = oflow(&[
+    let frame = render_frame(dir.path(), "conveyor-pick");
+    let encoder = root.join("configs/encoders/pixel-patch.toml");
+    let image = figure_twice(
+        dir.path(),
+        &[
             "factorize",
             "viz",
             "--image",
             frame.to_str().unwrap(),
             "--encoder",
-            root.join("configs/encoders/pixel-patch.toml")
-                .to_str()
-                .unwrap(),
+            encoder.to_str().unwrap(),
             "--k",
             "2,4,6,8,12",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        let stderr = String::from_utf8_lossy(&run.stderr);
-        assert!(run.status.success(), "{stderr}");
-        assert!(stderr.contains("K=12: sizes"), "{stderr}");
-        figures.push(std::fs::read(&out).unwrap());
-    }
-    assert_eq!(
-        figures[0], figures[1],
-        "same inputs must give the same figure"
+        ],
+        "K=12: sizes",
     );
-    let image = oflow_data::decode_png(&figures[0]).unwrap();
     // Six panels (input + five K) of the 112 px view drawn at 224 px under a 14 px caption.
     assert_eq!(
         (image.width, image.height),

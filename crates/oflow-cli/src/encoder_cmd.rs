@@ -110,6 +110,41 @@ fn read_png(path: &PathBuf) -> Result<oflow_data::RgbImage> {
     oflow_data::decode_png(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
+/// One PNG as the encoder sees it: the resized/cropped 8-bit view and its patch tokens.
+pub(crate) struct EncodedImage {
+    pub width: usize,
+    pub height: usize,
+    /// RGB bytes of the view, `height × width × 3`.
+    pub view: Vec<u8>,
+    /// `[1, patches, dim]`.
+    pub tokens: Tensor<3>,
+}
+
+pub(crate) fn encode_png(
+    encoder: &ImageEncoder,
+    path: &PathBuf,
+    device: &Device,
+) -> Result<EncodedImage> {
+    let img = read_png(path)?;
+    let rgb = RgbRef {
+        width: img.width,
+        height: img.height,
+        data: &img.rgb,
+    };
+    let (w, h, view) = encoder
+        .view(rgb)
+        .with_context(|| path.display().to_string())?;
+    let tokens = encoder
+        .encode(&[rgb], device)
+        .with_context(|| path.display().to_string())?;
+    Ok(EncodedImage {
+        width: w as usize,
+        height: h as usize,
+        view,
+        tokens,
+    })
+}
+
 fn pca(args: PcaArgs) -> Result<()> {
     let device = oflow_core::device::parse_device(&args.device)?;
     let spec = match (&args.weights, &args.encoder) {
@@ -126,22 +161,13 @@ fn pca(args: PcaArgs) -> Result<()> {
     let mut views = Vec::new();
     let mut features = Vec::new();
     for path in &args.image {
-        let img = read_png(path)?;
-        let rgb = RgbRef {
-            width: img.width,
-            height: img.height,
-            data: &img.rgb,
-        };
-        let (w, h, view) = encoder
-            .view(rgb)
-            .with_context(|| path.display().to_string())?;
-        let tokens: Vec<f32> = encoder
-            .encode(&[rgb], &device)
-            .with_context(|| path.display().to_string())?
+        let encoded = encode_png(&encoder, path, &device)?;
+        let tokens: Vec<f32> = encoded
+            .tokens
             .into_data()
             .try_to_vec()
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        views.push((w as usize, h as usize, view, features.len()));
+        views.push((encoded.width, encoded.height, encoded.view, features.len()));
         features.extend(tokens);
     }
     let dim = encoder.dim();

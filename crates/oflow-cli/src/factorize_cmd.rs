@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use burn::tensor::{Int, Tensor, TensorData};
 use clap::{Args, Subcommand};
-use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
+use oflow_encoder::{EncoderSpec, ImageEncoder};
 use oflow_factorization::{FactorizerConfig, KMeansConfig};
 use oflow_viz::{Image, categorical, panel_grid, plot::draw_text};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -270,22 +270,12 @@ fn viz(args: VizArgs) -> Result<()> {
     let device = oflow_core::device::parse_device(&args.device)?;
     let spec = EncoderSpec::from_file(&args.encoder)?;
     let encoder = ImageEncoder::from_spec(&spec, &device)?;
-    let bytes =
-        std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
-    let img =
-        oflow_data::decode_png(&bytes).map_err(|e| anyhow!("{}: {e}", args.image.display()))?;
-    let rgb = RgbRef {
-        width: img.width,
-        height: img.height,
-        data: &img.rgb,
-    };
-    let (w, h, view) = encoder
-        .view(rgb)
-        .with_context(|| args.image.display().to_string())?;
-    let (w, h) = (w as usize, h as usize);
-    let features = encoder
-        .encode(&[rgb], &device)
-        .with_context(|| args.image.display().to_string())?;
+    let crate::encoder_cmd::EncodedImage {
+        width: w,
+        height: h,
+        view,
+        tokens: features,
+    } = crate::encoder_cmd::encode_png(&encoder, &args.image, &device)?;
     let patch = encoder.patch_size();
     let (rows, cols) = (h / patch, w / patch);
     let tokens = features.dims()[1];

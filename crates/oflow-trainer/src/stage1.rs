@@ -286,7 +286,7 @@ impl Run<'_> {
             Some(ema) => {
                 metadata.insert(KEY_WEIGHTS.into(), format!("ema {}", ema.decay()));
                 let averaged = checkpoint::to_bytes(ema.shadow(), &metadata)?;
-                metadata.insert(KEY_WEIGHTS.into(), "raw training weights".into());
+                metadata.insert(KEY_WEIGHTS.into(), "raw".into());
                 (averaged, Some(checkpoint::to_bytes(model, &metadata)?))
             }
             None => (checkpoint::to_bytes(model, &metadata)?, None),

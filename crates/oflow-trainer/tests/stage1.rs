@@ -147,7 +147,7 @@ fn ema_runs_save_the_average_and_resume_exactly() {
     let (meta, averaged) = read("split", "foresight.safetensors");
     assert_eq!(meta["oflow.weights"], "ema 0.5");
     let (raw_meta, raw) = read("split", "foresight_train.safetensors");
-    assert_eq!(raw_meta["oflow.weights"], "raw training weights");
+    assert_eq!(raw_meta["oflow.weights"], "raw");
     assert_ne!(
         averaged, raw,
         "the average must differ from the last weights"

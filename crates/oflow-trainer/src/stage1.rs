@@ -7,7 +7,7 @@
 //!                             with `ema_decay` set, the averaged weights
 //! DIR/foresight_train.safetensors  the raw training weights (only with `ema_decay`), for --resume
 //! DIR/optimizer.bin           AdamW state (burn's optimizer record), for --resume
-//! DIR/trainer_state.json      step and the SHA-256 of the two files above
+//! DIR/trainer_state.json      step and the SHA-256 of the weight and optimizer files above
 //! DIR/metrics.jsonl           one line per optimizer step
 //! ```
 //!
@@ -318,12 +318,8 @@ impl Run<'_> {
         Ok(())
     }
 
-    /// Load the checkpoint, EMA and optimizer state for resuming; returns the step.
-    #[allow(clippy::type_complexity)]
-    fn restore(
-        &self,
-        device: &Device,
-    ) -> Result<(Foresight, Option<Ema<Foresight>>, ModuleOptimizer, u64), TrainError> {
+    /// Load the checkpoint, EMA and optimizer state for resuming.
+    fn restore(&self, device: &Device) -> Result<Restored, TrainError> {
         let state_path = self.dir.join(STATE_FILE);
         let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
             path: state_path.clone(),
@@ -395,8 +391,21 @@ impl Run<'_> {
                 )
             }
         };
-        Ok((stable_param_ids(model), ema, optim, state.step))
+        Ok(Restored {
+            model: stable_param_ids(model),
+            ema,
+            optim,
+            step: state.step,
+        })
     }
+}
+
+/// What a resumed run continues from.
+struct Restored {
+    model: Foresight,
+    ema: Option<Ema<Foresight>>,
+    optim: ModuleOptimizer,
+    step: u64,
 }
 
 /// Keep only metrics lines up to `step` (a resumed run rewrites what came after).
@@ -498,7 +507,12 @@ pub fn train_foresight(
     let train_device = device.clone().autodiff();
     let metrics_path = dir.join(METRICS_FILE);
     let (mut model, mut ema, mut optim, start) = if options.resume {
-        let (model, ema, optim, step) = run.restore(&train_device)?;
+        let Restored {
+            model,
+            ema,
+            optim,
+            step,
+        } = run.restore(&train_device)?;
         truncate_metrics(&metrics_path, step)?;
         (model, ema, optim, step)
     } else {

@@ -11,16 +11,17 @@ use burn::tensor::{Device, Distribution, Tensor};
 use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig};
 use oflow_nn::noise::{Stream, rng_for};
 
+/// The model of `configs/smoke.toml` (batch 7 below, as there).
 fn smoke() -> ForesightConfig {
     ForesightConfig {
-        latent_dim: 64,
+        latent_dim: 16,
         grid: [8, 8],
-        hidden: 64,
+        hidden: 128,
         layers: 2,
-        heads: 4,
-        mlp_ratio: 4.0,
-        rope_axes: [4, 6, 6],
-        rope_theta: 10000.0,
+        heads: 2,
+        mlp_ratio: 2.0,
+        rope_axes: [16, 24, 24],
+        rope_theta: 100.0,
         freq_dim: 64,
         eps: 1e-6,
     }
@@ -31,7 +32,7 @@ fn main() {
     println!("| size | params | tube (B x F) | step s | frames/s | tokens/s |");
     println!("|---|---|---|---|---|---|");
     let cases = [
-        ("smoke", smoke(), 8usize, 5usize, 20usize),
+        ("smoke", smoke(), 7usize, 5usize, 20usize),
         ("paper", ForesightConfig::paper(), 1, 2, 2),
     ];
     for (name, config, batch, frames, reps) in &cases {

@@ -12,7 +12,7 @@ use oflow_factorization::{FactorizerConfig, KMeansConfig};
 
 /// Paper-size cached rollout latency on the same 2-core machine (docs/BENCHMARKS.md,
 /// `cargo xtask bench foresight`), seconds per 4-frame prediction.
-const PAPER_ROLLOUT_S: f64 = 22.9;
+const PAPER_ROLLOUT_S: f64 = 20.2;
 
 fn main() {
     let device = Device::flex();

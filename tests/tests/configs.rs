@@ -47,3 +47,26 @@ fn paper_config_is_the_paper_model() {
         (10, 1e-4, 0.0, 100_000)
     );
 }
+
+#[test]
+fn stage2_configs_parse_and_fit_their_variants() {
+    use oflow_trainer::stage2::{PolicyTemplate, PolicyTrainSettings};
+    for file in ["tiny-policy.toml", "demo-policy.toml"] {
+        let policy: PolicyTemplate = section(file, "policy");
+        policy
+            .head
+            .validate()
+            .unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert_eq!(
+            policy.head.objects, None,
+            "{file}: the variant sets the object branch"
+        );
+        let train: PolicyTrainSettings = section(file, "train");
+        assert!(train.steps > 0 && train.batch_size > 0, "{file}");
+        assert_eq!(train.betas, [0.95, 0.999], "{file}: GR00T's AdamW betas");
+    }
+    for file in ["tiny.toml", "tiny-dinov2.toml", "demo.toml"] {
+        let model: ForesightConfig = section(file, "model");
+        model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
+    }
+}

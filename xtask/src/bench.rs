@@ -1,4 +1,4 @@
-//! `cargo xtask bench <sim|data|encoder|foresight|factorization|all>`: release-build benchmarks. Each is a `harness = false`
+//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|all>`: release-build benchmarks. Each is a `harness = false`
 //! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
 //! machine it ran on.
 
@@ -14,16 +14,18 @@ pub fn run(args: &[String]) -> Result<()> {
         "encoder" => &[("oflow-encoder", "encoder")],
         "foresight" => &[("oflow-foresight", "foresight")],
         "factorization" => &[("oflow-factorization", "factorize")],
+        "policy" => &[("oflow-policy", "policy")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
             ("oflow-encoder", "encoder"),
             ("oflow-foresight", "foresight"),
             ("oflow-factorization", "factorize"),
+            ("oflow-policy", "policy"),
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy or all"
             )
         }
     };

@@ -1,16 +1,32 @@
-//! `cargo xtask demo [--run-dir DIR] [--episodes N]`: the main job, until the policy exists:
-//! build `oflow` (release), collect expert demonstrations of every simulator task into a
-//! LeRobot v2.1 dataset, inspect it (stats, contact sheet), render one GIF per task, and
-//! measure the scripted experts' success rate under each perturbation.
+//! `cargo xtask demo [--run-dir DIR] [--robustness] [--episodes N]`: the main job, the paper's
+//! protocol at small scale. Collect demonstrations of every simulator task and encode them,
+//! train the foresight model (configs/demo.toml), train the `plain` action expert (no object
+//! branch: the stand-in for a pretrained VLA), fine-tune from it for the same number of steps
+//! the full model and the ablations (`oflow`, `no-foresight`, `no-oa`, and `plain` itself),
+//! evaluate every variant on every task in closed loop, and write `DIR/report.md` (tables and
+//! figures) and `DIR/results.json`. `--robustness` adds the seven perturbation axes.
+//!
+//! Every phase leaves a marker in `DIR/.done/`, so rerunning the command after an interruption
+//! continues with the first unfinished phase. Two processes run at once where phases are
+//! independent (the machine has two cores and small trainings use one each).
+//!
+//! `cargo xtask smoke [--run-dir DIR]` is the same pipeline with the tiny configs, one
+//! variant on the fallback encoder and one on the tiny DINOv2 fixture.
 
-use std::path::PathBuf;
-use std::process::Command;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
+use oflow_viz::{Bar, BarChart, LinePlot, Series, categorical};
+use serde_json::{Value, json};
 
 use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 const TASKS: [&str; 5] = ["reach", "push", "pick-place", "conveyor-pick", "handover"];
+const VARIANTS: [&str; 4] = ["oflow", "no-foresight", "no-oa", "plain"];
 const PERTURBATIONS: [&str; 7] = [
     "camera",
     "robot",
@@ -20,101 +36,774 @@ const PERTURBATIONS: [&str; 7] = [
     "noise",
     "layout",
 ];
+/// Fine-tuning steps of every variant (matched, as in the paper's comparison).
+const FINETUNE_STEPS: u64 = 1500;
+/// Fine-tuning learning rate (GR00T's; the base trains from scratch at the config's).
+const FINETUNE_LR: &str = "1e-4";
+/// Steps of the timing-only run without prototype precomputation.
+const TIMING_STEPS: u64 = 100;
+/// Episodes per task and perturbation in `--robustness`.
+const ROBUSTNESS_EPISODES: usize = 20;
+/// First evaluation seed (demonstrations use seeds from 0).
+const EVAL_SEED: &str = "10000";
 
-pub fn run(args: &[String]) -> Result<()> {
-    let mut run_dir = root().join("runs/demo");
-    let mut episodes = 20usize;
+struct Options {
+    run_dir: PathBuf,
+    robustness: bool,
+    episodes: usize,
+}
+
+fn parse(args: &[String], default_dir: &str) -> Result<Options> {
+    let mut o = Options {
+        run_dir: root().join(default_dir),
+        robustness: false,
+        episodes: 50,
+    };
     let mut it = args.iter();
     while let Some(a) = it.next() {
+        let mut value = || {
+            it.next()
+                .cloned()
+                .ok_or_else(|| anyhow::anyhow!("{a} needs a value"))
+        };
         match a.as_str() {
-            "--run-dir" => {
-                run_dir = PathBuf::from(
-                    it.next()
-                        .ok_or_else(|| anyhow::anyhow!("--run-dir needs a value"))?,
-                )
-            }
-            "--episodes" => {
-                episodes = it
-                    .next()
-                    .ok_or_else(|| anyhow::anyhow!("--episodes needs a value"))?
-                    .parse()?
-            }
+            "--run-dir" => o.run_dir = PathBuf::from(value()?),
+            "--episodes" => o.episodes = value()?.parse().context("--episodes")?,
+            "--robustness" => o.robustness = true,
             other => bail!(
-                "unknown option '{other}' for `cargo xtask demo` (expected --run-dir DIR, --episodes N)"
+                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness)"
             ),
         }
     }
-    std::fs::create_dir_all(&run_dir)?;
+    Ok(o)
+}
+
+/// Phases already finished in an earlier invocation are skipped.
+struct Progress {
+    done_dir: PathBuf,
+    timings: BTreeMap<String, f64>,
+    timings_file: PathBuf,
+}
+
+impl Progress {
+    fn new(run_dir: &Path) -> Result<Self> {
+        let done_dir = run_dir.join(".done");
+        std::fs::create_dir_all(&done_dir)?;
+        let timings_file = run_dir.join("timings.json");
+        let timings = std::fs::read_to_string(&timings_file)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+        Ok(Self {
+            done_dir,
+            timings,
+            timings_file,
+        })
+    }
+
+    fn step(&mut self, name: &str, f: impl FnOnce() -> Result<()>) -> Result<()> {
+        let marker = self.done_dir.join(name.replace(' ', "_"));
+        if marker.exists() {
+            eprintln!("==> {name}: done in an earlier run, skipped");
+            return Ok(());
+        }
+        let secs = phase(name, f)?;
+        self.timings.insert(name.to_string(), secs);
+        std::fs::write(
+            &self.timings_file,
+            serde_json::to_string_pretty(&self.timings)?,
+        )?;
+        std::fs::write(marker, format!("{secs:.1}\n"))?;
+        Ok(())
+    }
+}
+
+/// Run commands two at a time; each writes stdout to its file (if any) and stderr to its log.
+fn run_parallel(jobs: Vec<(Command, Option<PathBuf>, PathBuf)>) -> Result<()> {
+    let mut pending = jobs.into_iter();
+    let mut running: Vec<(Child, String, PathBuf)> = Vec::new();
+    loop {
+        while running.len() < 2 {
+            let Some((mut cmd, stdout, log)) = pending.next() else {
+                break;
+            };
+            let line = format!("{cmd:?}");
+            eprintln!("    start {line}");
+            cmd.current_dir(root()).stderr(File::create(&log)?);
+            match &stdout {
+                Some(path) => cmd.stdout(File::create(path)?),
+                None => cmd.stdout(Stdio::null()),
+            };
+            running.push((
+                cmd.spawn()
+                    .with_context(|| format!("cannot start {line}"))?,
+                line,
+                log,
+            ));
+        }
+        if running.is_empty() {
+            return Ok(());
+        }
+        let (mut child, line, log) = running.remove(0);
+        let status = child.wait()?;
+        if !status.success() {
+            for (mut c, _, _) in running {
+                let _ = c.kill();
+            }
+            let tail = std::fs::read_to_string(&log).unwrap_or_default();
+            let last = tail
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("");
+            bail!("{line} failed ({status}); {}: {last}", log.display());
+        }
+    }
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+pub fn run(args: &[String]) -> Result<()> {
+    let o = parse(args, "runs/demo")?;
+    let started = Instant::now();
+    let dir = &o.run_dir;
+    std::fs::create_dir_all(dir)?;
     phase("build oflow (release)", || {
         run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
     })?;
     let oflow = oflow_bin("release");
-    let data = run_dir.join("data");
-    let n = episodes.to_string();
-    phase("collect demonstrations", || {
+    let mut progress = Progress::new(dir)?;
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let stage1 = dir.join("foresight");
+    let foresight = stage1.join("foresight.safetensors");
+    let policy_config = root().join("configs/demo-policy.toml");
+
+    let encoder_file = dir.join("encoder.toml");
+    write_encoder_file(&encoder_file)?;
+    let data = stage1.join("data");
+    let latents = stage1.join("latents");
+    progress.step("data: collect demonstrations and encode them", || {
+        let (tasks, episodes, seed, size) = demo_data()?;
         run_cmd(
             Command::new(&oflow)
-                .args([
-                    "sim",
-                    "collect",
-                    "--task",
-                    "all",
-                    "--episodes",
-                    &n,
-                    "--seed",
-                    "0",
-                    "--overwrite",
-                    "--out",
-                ])
+                .args(["sim", "collect", "--overwrite", "--task", &tasks])
+                .args(["--episodes", &episodes, "--seed", &seed, "--size", &size])
+                .arg("--out")
                 .arg(&data),
-        )
-    })?;
-    phase("inspect dataset", || {
+        )?;
+        let _ = std::fs::remove_dir_all(&latents);
         run_cmd(
             Command::new(&oflow)
-                .args(["dataset", "inspect", "--validate", "--contact-sheet"])
-                .arg(run_dir.join("contact_sheet.png"))
-                .arg(&data),
+                .args(["encode-dataset", "--dtype", "f16", "--dataset"])
+                .arg(&data)
+                .arg("--encoder")
+                .arg(&encoder_file)
+                .arg("--out")
+                .arg(&latents),
         )
     })?;
-    phase("render episodes", || {
-        for task in TASKS {
-            run_cmd(
-                Command::new(&oflow)
-                    .args(["sim", "render", "--task", task, "--seed", "100", "--out"])
-                    .arg(run_dir.join(format!("{task}.gif"))),
-            )?;
+    let base = dir.join("base-plain");
+    // The plain base attends to no object tokens, so it trains beside stage I (one core each).
+    progress.step("stage I and the plain base", || {
+        let mut fs = Command::new(&oflow);
+        fs.args(["train-foresight", "--config"])
+            .arg(root().join("configs/demo.toml"))
+            .arg("--run-dir")
+            .arg(&stage1);
+        if stage1.join("trainer_state.json").exists() {
+            fs.arg("--resume");
         }
-        Ok(())
+        let _ = std::fs::remove_dir_all(&base);
+        let mut plain = Command::new(&oflow);
+        plain
+            .args(["train-policy", "--variant", "plain", "--config"])
+            .arg(&policy_config)
+            .arg("--encoder")
+            .arg(&encoder_file)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--cache")
+            .arg(&latents)
+            .arg("--run-dir")
+            .arg(&base);
+        run_parallel(vec![
+            (fs, None, logs.join("train-foresight.log")),
+            (plain, None, logs.join("train-plain-base.log")),
+        ])
     })?;
-    phase("expert success under perturbations", || {
-        run_cmd(Command::new(&oflow).args([
+    progress.step("stage II: fine-tune every variant", || {
+        let steps = FINETUNE_STEPS.to_string();
+        let mut jobs = Vec::new();
+        for v in VARIANTS {
+            let out = dir.join("variants").join(v);
+            let _ = std::fs::remove_dir_all(&out);
+            let mut cmd = Command::new(&oflow);
+            cmd.args(["train-policy", "--variant", v, "--steps", &steps])
+                .args(["--lr", FINETUNE_LR, "--config"])
+                .arg(&policy_config)
+                .arg("--foresight")
+                .arg(&foresight)
+                .arg("--init")
+                .arg(base.join("policy.safetensors"))
+                .arg("--run-dir")
+                .arg(&out);
+            jobs.push((cmd, None, logs.join(format!("train-{v}.log"))));
+        }
+        // Timing only: the full model without precomputed prototypes.
+        let out = dir.join("timing-no-precompute");
+        let _ = std::fs::remove_dir_all(&out);
+        let mut cmd = Command::new(&oflow);
+        cmd.args([
+            "train-policy",
+            "--variant",
+            "oflow",
+            "--precompute",
+            "false",
+            "--steps",
+            &TIMING_STEPS.to_string(),
+            "--config",
+        ])
+        .arg(&policy_config)
+        .arg("--foresight")
+        .arg(&foresight)
+        .arg("--run-dir")
+        .arg(&out);
+        jobs.push((cmd, None, logs.join("train-timing-no-precompute.log")));
+        run_parallel(jobs)
+    })?;
+    let eval_dir = dir.join("eval");
+    std::fs::create_dir_all(&eval_dir)?;
+    let episodes = o.episodes.to_string();
+    progress.step("evaluate every variant", || {
+        let mut jobs = Vec::new();
+        for v in VARIANTS {
+            let mut cmd = Command::new(&oflow);
+            cmd.args(["eval", "--task", "all", "--json", "--episodes", &episodes])
+                .args(["--seed", EVAL_SEED, "--gifs", "1", "--gif-dir"])
+                .arg(dir.join("gifs").join(v))
+                .arg("--policy")
+                .arg(dir.join("variants").join(v).join("policy.safetensors"));
+            jobs.push((
+                cmd,
+                Some(eval_dir.join(format!("{v}.json"))),
+                logs.join(format!("eval-{v}.log")),
+            ));
+        }
+        let mut cmd = Command::new(&oflow);
+        cmd.args([
             "sim",
             "eval-expert",
             "--task",
             "all",
+            "--json",
             "--episodes",
-            "50",
-            "--seed",
-            "10000",
-        ]))?;
-        for p in PERTURBATIONS {
-            eprintln!("-- perturbation {p}");
-            run_cmd(Command::new(&oflow).args([
-                "sim",
-                "eval-expert",
-                "--task",
-                "all",
-                "--episodes",
-                "20",
-                "--seed",
-                "10000",
-                "--perturbation",
-                p,
-            ]))?;
-        }
-        Ok(())
+        ])
+        .arg(&episodes)
+        .args(["--seed", EVAL_SEED]);
+        jobs.push((
+            cmd,
+            Some(eval_dir.join("expert.json")),
+            logs.join("eval-expert.log"),
+        ));
+        run_parallel(jobs)
     })?;
-    eprintln!("demo outputs in {}", run_dir.display());
+    if o.robustness {
+        progress.step("evaluate under perturbations", || {
+            let n = ROBUSTNESS_EPISODES.to_string();
+            let mut jobs = Vec::new();
+            for p in PERTURBATIONS {
+                for v in VARIANTS {
+                    let mut cmd = Command::new(&oflow);
+                    cmd.args(["eval", "--task", "all", "--json", "--episodes", &n])
+                        .args(["--seed", EVAL_SEED, "--perturbation", p, "--policy"])
+                        .arg(dir.join("variants").join(v).join("policy.safetensors"));
+                    jobs.push((
+                        cmd,
+                        Some(eval_dir.join(format!("{v}--{p}.json"))),
+                        logs.join(format!("eval-{v}-{p}.log")),
+                    ));
+                }
+            }
+            run_parallel(jobs)
+        })?;
+    }
+    progress.step("figures", || figures(&oflow, dir, &stage1))?;
+    let total = started.elapsed().as_secs_f64();
+    report(dir, &o, &progress.timings, total)?;
+    eprintln!(
+        "demo finished in {:.1} min: {} and {}",
+        total / 60.0,
+        dir.join("report.md").display(),
+        dir.join("results.json").display()
+    );
+    Ok(())
+}
+
+fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
+    let fig = dir.join("figures");
+    std::fs::create_dir_all(&fig)?;
+    // Foresight PCA strip of a conveyor-pick episode (tasks are recorded in TASKS order).
+    let conveyor = TASKS
+        .iter()
+        .position(|t| *t == "conveyor-pick")
+        .expect("task");
+    let per_task = demo_episodes_per_task()?;
+    run_cmd(
+        Command::new(oflow)
+            .args(["foresight", "viz", "--checkpoint"])
+            .arg(stage1.join("foresight.safetensors"))
+            .arg("--dataset")
+            .arg(stage1.join("data"))
+            .args(["--episode", &(conveyor * per_task).to_string()])
+            .arg("--out")
+            .arg(fig.join("foresight_pca.png")),
+    )?;
+    // K-means maps of one frame with the demo's encoder.
+    let frame = fig.join("conveyor_frame.png");
+    run_cmd(
+        Command::new(oflow)
+            .args([
+                "sim",
+                "render",
+                "--task",
+                "conveyor-pick",
+                "--seed",
+                EVAL_SEED,
+                "--frames",
+                "1",
+                "--out",
+            ])
+            .arg(&frame),
+    )?;
+    let encoder_file = dir.join("encoder.toml");
+    run_cmd(
+        Command::new(oflow)
+            .args(["factorize", "viz", "--image"])
+            .arg(&frame)
+            .arg("--encoder")
+            .arg(&encoder_file)
+            .args(["--k", "1,2,4,8"])
+            .arg("--out")
+            .arg(fig.join("kmeans.png")),
+    )?;
+    // Loss curves of every stage-II run.
+    let mut series = Vec::new();
+    let mut runs = vec![("base (plain)".to_string(), dir.join("base-plain"))];
+    runs.extend(
+        VARIANTS
+            .iter()
+            .map(|v| (format!("fine-tune {v}"), dir.join("variants").join(v))),
+    );
+    for (i, (name, run)) in runs.iter().enumerate() {
+        let text = std::fs::read_to_string(run.join("metrics.jsonl"))?;
+        let mut ema: Option<f64> = None;
+        let offset = if i == 0 { 0.0 } else { base_steps(dir)? };
+        let points = text
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .filter_map(|v| Some((v["step"].as_f64()?, v["loss"].as_f64()?)))
+            .map(|(s, l)| {
+                let e = ema.map_or(l, |p| 0.97 * p + 0.03 * l);
+                ema = Some(e);
+                (s + offset, e)
+            })
+            .collect();
+        series.push(Series {
+            name: name.clone(),
+            color: categorical(i),
+            points,
+        });
+    }
+    let plot = LinePlot {
+        title: "stage II loss (smoothed)".into(),
+        x_label: "optimizer step (fine-tunes continue the base)".into(),
+        y_label: "velocity MSE".into(),
+        log_y: true,
+        series,
+    };
+    std::fs::write(fig.join("loss.png"), plot.render(900, 480).to_png()?)?;
+    Ok(())
+}
+
+/// `[encoder]` of configs/demo.toml as a file of its own (what `--encoder` options take).
+fn write_encoder_file(path: &Path) -> Result<()> {
+    let config: toml::Value =
+        toml::from_str(&std::fs::read_to_string(root().join("configs/demo.toml"))?)?;
+    let mut encoder = toml::map::Map::new();
+    encoder.insert("encoder".into(), config["encoder"].clone());
+    std::fs::write(path, toml::to_string(&encoder)?)?;
+    Ok(())
+}
+
+/// `[data] sim` of configs/demo.toml as `oflow sim collect` arguments.
+fn demo_data() -> Result<(String, String, String, String)> {
+    let config: toml::Value =
+        toml::from_str(&std::fs::read_to_string(root().join("configs/demo.toml"))?)?;
+    let sim = &config["data"]["sim"];
+    let tasks: Vec<&str> = sim["tasks"]
+        .as_array()
+        .context("configs/demo.toml: data.sim.tasks")?
+        .iter()
+        .filter_map(|t| t.as_str())
+        .collect();
+    let int = |k: &str, d: i64| sim.get(k).and_then(|v| v.as_integer()).unwrap_or(d);
+    Ok((
+        tasks.join(","),
+        int("episodes", 30).to_string(),
+        int("seed", 0).to_string(),
+        int("image_size", 112).to_string(),
+    ))
+}
+
+fn demo_episodes_per_task() -> Result<usize> {
+    let config: toml::Value =
+        toml::from_str(&std::fs::read_to_string(root().join("configs/demo.toml"))?)?;
+    config["data"]["sim"]["episodes"]
+        .as_integer()
+        .map(|n| n as usize)
+        .context("configs/demo.toml: data.sim.episodes")
+}
+
+fn base_steps(dir: &Path) -> Result<f64> {
+    let t = read_json(&dir.join("base-plain/timing.json"))?;
+    Ok(t["steps"].as_f64().unwrap_or(0.0))
+}
+
+fn task_table(v: &Value) -> Value {
+    let mut tasks = serde_json::Map::new();
+    for t in TASKS {
+        let r = &v["tasks"][t];
+        tasks.insert(
+            t.into(),
+            json!({"success": r["success"], "ci95": r["ci95"], "episodes": r["episodes"]}),
+        );
+    }
+    let mean = TASKS
+        .iter()
+        .filter_map(|t| v["tasks"][t]["success"].as_f64())
+        .sum::<f64>()
+        / TASKS.len() as f64;
+    json!({"tasks": tasks, "mean": mean})
+}
+
+fn pct(v: &Value) -> String {
+    v.as_f64()
+        .map_or("–".into(), |x| format!("{:.0}", 100.0 * x))
+}
+
+fn ci(v: &Value) -> String {
+    match (v[0].as_f64(), v[1].as_f64()) {
+        (Some(a), Some(b)) => format!("[{:.0}, {:.0}]", 100.0 * a, 100.0 * b),
+        _ => "–".into(),
+    }
+}
+
+fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) -> Result<()> {
+    let eval_dir = dir.join("eval");
+    let mut variants = serde_json::Map::new();
+    let mut latency = serde_json::Map::new();
+    for v in VARIANTS {
+        let e = read_json(&eval_dir.join(format!("{v}.json")))?;
+        let mut entry = task_table(&e);
+        latency.insert(v.into(), e["latency"].clone());
+        if o.robustness {
+            let mut per = serde_json::Map::new();
+            for p in PERTURBATIONS {
+                let pe = read_json(&eval_dir.join(format!("{v}--{p}.json")))?;
+                per.insert(p.into(), task_table(&pe));
+            }
+            entry["perturbations"] = Value::Object(per);
+        }
+        variants.insert(v.into(), entry);
+    }
+    let expert = task_table(&read_json(&eval_dir.join("expert.json"))?);
+    let with = read_json(&dir.join("variants/oflow/timing.json"))?;
+    let without = read_json(&dir.join("timing-no-precompute/timing.json"))?;
+    let (on_ms, off_ms) = (
+        with["ms_per_step"].as_f64().unwrap_or(f64::NAN),
+        without["ms_per_step"].as_f64().unwrap_or(f64::NAN),
+    );
+    let pre_s = with["precompute_s"].as_f64().unwrap_or(0.0);
+    let steps = with["steps"].as_f64().unwrap_or(0.0);
+    let speedup = (steps * off_ms / 1e3) / (pre_s + steps * on_ms / 1e3);
+    let results = json!({
+        "variants": variants,
+        "expert": expert,
+        "episodes_per_task": o.episodes,
+        "eval_seed": EVAL_SEED.parse::<u64>().unwrap_or(0),
+        "finetune_steps": FINETUNE_STEPS,
+        "finetune_lr": FINETUNE_LR,
+        "precompute": {
+            "ms_per_step_with": on_ms, "ms_per_step_without": off_ms,
+            "precompute_s": pre_s, "speedup_over_finetune": speedup,
+        },
+        "latency": latency,
+        "timings_s": timings,
+        "total_s": total,
+    });
+    std::fs::write(
+        dir.join("results.json"),
+        serde_json::to_string_pretty(&results)?,
+    )?;
+
+    // Success bars with intervals.
+    let chart = BarChart {
+        title: format!("closed-loop success, {} episodes per task", o.episodes),
+        y_label: "success (95% Wilson)".into(),
+        groups: TASKS.iter().map(|t| t.to_string()).collect(),
+        series: VARIANTS
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v.to_string(), categorical(i + 1)))
+            .collect(),
+        bars: TASKS
+            .iter()
+            .map(|t| {
+                VARIANTS
+                    .iter()
+                    .map(|v| {
+                        let r = &results["variants"][v]["tasks"][t];
+                        Some(Bar {
+                            value: r["success"].as_f64()?,
+                            interval: (r["ci95"][0].as_f64()?, r["ci95"][1].as_f64()?),
+                        })
+                    })
+                    .collect()
+            })
+            .collect(),
+    };
+    std::fs::write(
+        dir.join("figures/success.png"),
+        chart.render(900, 420).to_png()?,
+    )?;
+
+    let mut md = String::new();
+    md.push_str("# OFlow demo report\n\n");
+    md.push_str(&format!(
+        "Generated by `cargo xtask demo{}` in {:.1} min (wall clock, after compilation). \
+         Everything below was measured in this run.\n\n",
+        if o.robustness { " --robustness" } else { "" },
+        total / 60.0
+    ));
+    md.push_str(
+        "**Setting.** The embedded 2-D simulator, every task, expert demonstrations \
+         (`configs/demo.toml`), the training-free pixel-patch encoder (not DINOv2), the VL \
+         stand-in (pooled encoder tokens and hashed instruction words: not a language model, \
+         so language-perturbation results reflect the stand-in), a 4-block action expert of \
+         width 128 (`configs/demo-policy.toml`). The `plain` head is trained first from \
+         scratch and every variant is fine-tuned from it for the same number of steps at \
+         GR00T's fine-tuning rate; the fine-tuned `plain` is the control for extra training.\n\n",
+    );
+    md.push_str(&format!(
+        "## Success rate (%), {} episodes per task, seeds from {EVAL_SEED}\n\n",
+        o.episodes
+    ));
+    md.push_str("| variant | ");
+    md.push_str(&TASKS.join(" | "));
+    md.push_str(" | mean |\n|---|");
+    md.push_str(&"---|".repeat(TASKS.len() + 1));
+    md.push('\n');
+    let mut rows: Vec<(String, &Value)> = VARIANTS
+        .iter()
+        .map(|v| (v.to_string(), &results["variants"][v]))
+        .collect();
+    rows.push(("scripted expert".into(), &results["expert"]));
+    for (name, r) in rows {
+        md.push_str(&format!("| {name} |"));
+        for t in TASKS {
+            let e = &r["tasks"][t];
+            md.push_str(&format!(" {} {} |", pct(&e["success"]), ci(&e["ci95"])));
+        }
+        md.push_str(&format!(" **{}** |\n", pct(&r["mean"])));
+    }
+    let cp = |v: &str| &results["variants"][v]["tasks"]["conveyor-pick"];
+    let (a, b) = (cp("oflow"), cp("no-foresight"));
+    let gap = 100.0 * (a["success"].as_f64().unwrap_or(0.0) - b["success"].as_f64().unwrap_or(0.0));
+    let overlap = a["ci95"][0].as_f64() <= b["ci95"][1].as_f64()
+        && b["ci95"][0].as_f64() <= a["ci95"][1].as_f64();
+    let mean = results["variants"]["oflow"]["mean"].as_f64().unwrap_or(0.0);
+    md.push_str("\n## Goals\n\n");
+    md.push_str(&format!(
+        "- Full OFlow mean success ≥ 60 %: **{:.0} %**, {}.\n",
+        100.0 * mean,
+        if mean >= 0.6 { "met" } else { "not met" }
+    ));
+    md.push_str(&format!(
+        "- `conveyor-pick`, OFlow vs `no-foresight` ≥ +10 points with non-overlapping intervals: \
+         {gap:+.0} points, intervals {} {} vs {}: **{}**.\n",
+        if overlap { "overlap" } else { "do not overlap" },
+        ci(&a["ci95"]),
+        ci(&b["ci95"]),
+        if gap >= 10.0 && !overlap {
+            "met"
+        } else {
+            "not met"
+        }
+    ));
+    md.push_str(&format!(
+        "- Demo within 30 minutes: **{:.1} min**, {}.\n",
+        total / 60.0,
+        if total <= 1800.0 { "met" } else { "not met" }
+    ));
+    if o.robustness {
+        md.push_str("\n## Robustness: mean success (%) over tasks per perturbation\n\n| variant |");
+        for p in PERTURBATIONS {
+            md.push_str(&format!(" {p} |"));
+        }
+        md.push_str("\n|---|");
+        md.push_str(&"---|".repeat(PERTURBATIONS.len()));
+        md.push('\n');
+        for v in VARIANTS {
+            md.push_str(&format!("| {v} |"));
+            for p in PERTURBATIONS {
+                md.push_str(&format!(
+                    " {} |",
+                    pct(&results["variants"][v]["perturbations"][p]["mean"])
+                ));
+            }
+            md.push('\n');
+        }
+        md.push_str(&format!(
+            "\n{ROBUSTNESS_EPISODES} episodes per task and perturbation at strength 1.\n"
+        ));
+    }
+    md.push_str("\n## Prototype precomputation\n\n");
+    md.push_str(&format!(
+        "With precomputed prototypes a fine-tuning step took {on_ms:.1} ms after {pre_s:.1} s of \
+         precomputation; without, {off_ms:.1} ms ({TIMING_STEPS} timing steps). Over \
+         {steps:.0} fine-tuning steps that is a {speedup:.1}x speed-up.\n"
+    ));
+    md.push_str("\n## Policy latency (mean per batched call, ms)\n\n| variant | batch | encode | foresight | factorize | vl | action | total |\n|---|---|---|---|---|---|---|---|\n");
+    for v in VARIANTS {
+        let l = &results["latency"][v];
+        let m = &l["per_call_ms"];
+        let f = |k: &str| m[k].as_f64().map_or("–".into(), |x| format!("{x:.1}"));
+        md.push_str(&format!(
+            "| {v} | {:.1} | {} | {} | {} | {} | {} | {} |\n",
+            l["mean_batch"].as_f64().unwrap_or(0.0),
+            f("encode"),
+            f("foresight"),
+            f("factorize"),
+            f("vl"),
+            f("action"),
+            f("total")
+        ));
+    }
+    md.push_str("\n## Time per phase (s)\n\n| phase | seconds |\n|---|---|\n");
+    for (k, s) in timings {
+        md.push_str(&format!("| {k} | {s:.1} |\n"));
+    }
+    md.push_str(
+        "\n## Figures\n\n\
+         ![success](figures/success.png)\n\n\
+         ![stage II loss](figures/loss.png)\n\n\
+         Stage I loss: ![stage I loss](foresight/loss.png)\n\n\
+         Foresight on a held-in conveyor-pick episode (frames, PCA of true latents, PCA of \
+         predicted latents): ![foresight](figures/foresight_pca.png)\n\n\
+         K-means maps of a conveyor-pick frame (K = 1, 2, 4, 8): ![kmeans](figures/kmeans.png)\n\n\
+         Sample episodes: `gifs/<variant>/`.\n",
+    );
+    std::fs::write(dir.join("report.md"), md)?;
+    Ok(())
+}
+
+/// `cargo xtask smoke [--run-dir DIR]`: the demo's pipeline with the tiny configs (seconds per
+/// stage). Leaves `DIR/foresight/foresight.safetensors` and `DIR/policy/policy.safetensors`
+/// (the full model fine-tuned from a `plain` base) and their evaluations, plus the same
+/// pipeline on the tiny DINOv2 fixture in `DIR/dinov2/`.
+pub fn smoke(args: &[String]) -> Result<()> {
+    let o = parse(args, "runs/smoke-pipeline")?;
+    let started = Instant::now();
+    phase("build oflow (release)", || {
+        run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
+    })?;
+    let oflow = oflow_bin("release");
+    let dir = &o.run_dir;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir)?;
+    for (name, stage1_config) in [
+        ("pixel-patch", "configs/tiny.toml"),
+        ("dinov2", "configs/tiny-dinov2.toml"),
+    ] {
+        let sub = if name == "dinov2" {
+            dir.join("dinov2")
+        } else {
+            dir.to_path_buf()
+        };
+        let stage1 = sub.join("foresight");
+        let foresight = stage1.join("foresight.safetensors");
+        let policy_config = root().join("configs/tiny-policy.toml");
+        phase(&format!("{name}: stage I"), || {
+            run_cmd(
+                Command::new(&oflow)
+                    .args(["train-foresight", "--config"])
+                    .arg(root().join(stage1_config))
+                    .arg("--run-dir")
+                    .arg(&stage1),
+            )
+        })?;
+        phase(
+            &format!("{name}: stage II (plain base, then oflow from it)"),
+            || {
+                run_cmd(
+                    Command::new(&oflow)
+                        .args(["train-policy", "--variant", "plain", "--config"])
+                        .arg(&policy_config)
+                        .arg("--foresight")
+                        .arg(&foresight)
+                        .arg("--run-dir")
+                        .arg(sub.join("base-plain")),
+                )?;
+                run_cmd(
+                    Command::new(&oflow)
+                        .args(["train-policy", "--variant", "oflow", "--config"])
+                        .arg(&policy_config)
+                        .arg("--foresight")
+                        .arg(&foresight)
+                        .arg("--init")
+                        .arg(sub.join("base-plain/policy.safetensors"))
+                        .arg("--run-dir")
+                        .arg(sub.join("policy")),
+                )
+            },
+        )?;
+        phase(&format!("{name}: closed-loop evaluation"), || {
+            let out = File::create(sub.join("eval.json"))?;
+            let status = Command::new(&oflow)
+                .args([
+                    "eval",
+                    "--task",
+                    "all",
+                    "--episodes",
+                    "2",
+                    "--json",
+                    "--policy",
+                ])
+                .arg(sub.join("policy/policy.safetensors"))
+                .current_dir(root())
+                .stdout(out)
+                .status()?;
+            if !status.success() {
+                bail!("oflow eval failed ({status})");
+            }
+            let report = read_json(&sub.join("eval.json"))?;
+            eprintln!(
+                "    {name}: {} episodes, success {:.0} % (tiny settings: plumbing, not skill)",
+                report["episodes"],
+                100.0 * report["success"].as_f64().unwrap_or(0.0)
+            );
+            Ok(())
+        })?;
+    }
+    eprintln!(
+        "smoke pipeline finished in {:.1} s: {}",
+        started.elapsed().as_secs_f64(),
+        dir.join("policy/policy.safetensors").display()
+    );
     Ok(())
 }

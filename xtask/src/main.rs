@@ -28,21 +28,25 @@ fn run() -> Result<()> {
         "test" => test::run(rest),
         "bench" => bench::run(rest),
         "demo" => demo::run(rest),
+        "smoke" => demo::smoke(rest),
         "train-foresight" => train::foresight(rest),
+        "train-policy" => train::policy(rest),
         "help" | "--help" | "-h" => {
             eprintln!(
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
-                 bench <sim|data|encoder|foresight|factorization|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
-                 demo [--run-dir DIR]   the main job: collect, inspect and render demonstrations of every task\n  \
-                 train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training"
+                 bench <sim|data|encoder|foresight|factorization|policy|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 demo [--run-dir DIR] [--robustness] [--episodes N]  the main job: data, both stages, every variant, closed-loop evaluation, report.md and results.json\n  \
+                 smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
+                 train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \
+                 train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--resume]  stage II"
             );
             Ok(())
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, bench, demo or train-foresight (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, bench, demo, smoke, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }

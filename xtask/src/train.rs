@@ -1,7 +1,8 @@
-//! `cargo xtask train-foresight --config FILE [--run-dir DIR] [--resume] [--device D]`: build
-//! `oflow` (release) and run stage I. What it runs is `oflow train-foresight` with the same
-//! arguments: data collection (for a simulator source), the latent cache, training, the
-//! checkpoint and the loss plot all happen there.
+//! `cargo xtask train-foresight --config FILE [--run-dir DIR] [--resume] [--device D]` and
+//! `cargo xtask train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH]
+//! [--resume] [--device D]`: build `oflow` (release) and run stage I or II. What they run is
+//! `oflow train-foresight` / `oflow train-policy` with the same arguments: data, latent
+//! cache, training, the checkpoint and the loss plot all happen there.
 
 use std::process::Command;
 
@@ -10,34 +11,64 @@ use anyhow::{Result, bail};
 use crate::{cargo, oflow_bin, phase, run_cmd};
 
 pub fn foresight(args: &[String]) -> Result<()> {
+    forward(
+        args,
+        "train-foresight",
+        &["--config", "--run-dir", "--device"],
+    )
+}
+
+pub fn policy(args: &[String]) -> Result<()> {
+    forward(
+        args,
+        "train-policy",
+        &[
+            "--config",
+            "--run-dir",
+            "--device",
+            "--foresight",
+            "--init",
+            "--variant",
+            "--steps",
+            "--lr",
+            "--encoder",
+            "--precompute",
+            "--dataset",
+            "--cache",
+        ],
+    )
+}
+
+fn forward(args: &[String], command: &str, valued: &[&str]) -> Result<()> {
     let mut forwarded = Vec::new();
     let mut has_config = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
-            "--config" | "--run-dir" | "--device" => {
+            a if valued.contains(&a) => {
                 let value = it
                     .next()
                     .ok_or_else(|| anyhow::anyhow!("{a} needs a value"))?;
                 has_config |= a == "--config";
-                forwarded.extend([a.clone(), value.clone()]);
+                forwarded.extend([a.to_string(), value.clone()]);
             }
             "--resume" => forwarded.push(a.clone()),
             other => bail!(
-                "unknown option '{other}' for `cargo xtask train-foresight` (expected --config FILE, --run-dir DIR, --resume, --device D)"
+                "unknown option '{other}' for `cargo xtask {command}` (expected {}, --resume)",
+                valued.join(", ")
             ),
         }
     }
     if !has_config {
-        bail!("`cargo xtask train-foresight` needs --config FILE (e.g. configs/smoke.toml)");
+        bail!("`cargo xtask {command}` needs --config FILE (see configs/README.md)");
     }
     phase("build oflow (release)", || {
         run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
     })?;
-    phase("train foresight", || {
+    phase(command, || {
         run_cmd(
             Command::new(oflow_bin("release"))
-                .arg("train-foresight")
+                .arg(command)
                 .args(&forwarded),
         )
     })?;

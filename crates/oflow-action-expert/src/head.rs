@@ -22,9 +22,9 @@ use crate::layers::{
     VlBlock, bucket_sinusoid,
 };
 
-/// Sizes of the head. Defaults are GR00T-N1.5-3B's.
+/// Sizes of the head. Defaults are GR00T-N1.5-3B's; a config file names only what differs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ActionHeadConfig {
     /// Padded action width (32).
     pub action_dim: usize,

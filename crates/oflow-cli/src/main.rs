@@ -12,6 +12,7 @@ mod factorize_cmd;
 mod foresight_cmd;
 mod latents_cmd;
 mod plot;
+mod policy_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -48,6 +49,11 @@ enum Command {
     /// Foresight checkpoints: evaluation.
     #[command(subcommand)]
     Foresight(foresight_cmd::ForesightCommand),
+    /// Stage II: train the action expert with the foresight model and VL frozen; writes a
+    /// self-contained policy.safetensors.
+    TrainPolicy(policy_cmd::TrainPolicyArgs),
+    /// Closed-loop success of a policy in the simulator (95 % Wilson intervals).
+    Eval(policy_cmd::EvalArgs),
     /// Object-aware factorization: hierarchical K-means over patch features.
     Factorize(factorize_cmd::FactorizeCmd),
     /// Compute backends.
@@ -73,6 +79,8 @@ fn main() {
         Command::TrainForesight(args) => foresight_cmd::train(args),
         Command::Foresight(cmd) => foresight_cmd::run(cmd),
         Command::Factorize(cmd) => factorize_cmd::run(cmd),
+        Command::TrainPolicy(args) => policy_cmd::train(args),
+        Command::Eval(args) => policy_cmd::eval(args),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

@@ -7,6 +7,11 @@ use oflow_viz::{LinePlot, Series};
 
 /// Plot the loss of every line of `metrics` (raw and exponentially smoothed) to `out`.
 pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
+    loss_curve_titled(metrics, out, "stage I: foresight training loss")
+}
+
+/// [`loss_curve`] with a title.
+pub fn loss_curve_titled(metrics: &Path, out: &Path, title: &str) -> Result<()> {
     let text = std::fs::read_to_string(metrics)
         .with_context(|| format!("reading {}", metrics.display()))?;
     let mut raw = Vec::new();
@@ -28,7 +33,7 @@ pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
         smooth.push((s, e));
     }
     let plot = LinePlot {
-        title: "stage I: foresight training loss".into(),
+        title: title.into(),
         x_label: "optimizer step".into(),
         y_label: "velocity MSE".into(),
         log_y: true,

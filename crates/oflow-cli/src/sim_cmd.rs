@@ -323,7 +323,7 @@ fn render(args: RenderArgs) -> Result<()> {
     Ok(())
 }
 
-fn write_gif(path: &Path, frames: &[oflow_sim::Image]) -> Result<()> {
+pub(crate) fn write_gif(path: &Path, frames: &[oflow_sim::Image]) -> Result<()> {
     let (w, h) = (frames[0].width as u16, frames[0].height as u16);
     let mut bytes = Vec::new();
     {

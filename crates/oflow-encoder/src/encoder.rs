@@ -187,7 +187,7 @@ impl ImageEncoder {
     pub fn dim(&self) -> usize {
         match self {
             Self::Dinov2 { config, .. } => config.hidden_size,
-            Self::PixelPatch(e, _) => e.config().dim,
+            Self::PixelPatch(e, _) => e.output_dim(),
         }
     }
 
@@ -288,7 +288,9 @@ mod tests {
             EncoderSpec::PixelPatch(PixelPatchConfig {
                 patch: 14,
                 dim: 32,
-                seed: 0
+                seed: 0,
+                position_dim: 0,
+                position_scale: 1.0,
             })
         );
         let spec = EncoderSpec::from_toml(

@@ -2,6 +2,13 @@
 //! to `dim` features by a fixed Gaussian matrix drawn from a seed. It has no learned weights,
 //! so the embedded demo can run where no DINOv2 checkpoint is available; it is **not** DINOv2
 //! and every report that uses it must say so ([`PixelPatchEncoder::LABEL`]).
+//!
+//! A projection of colors alone says nothing about where a patch is, while ViT features
+//! (DINOv2's, the VL backbone's) carry their position embedding: a policy cannot localize an
+//! object from position-free tokens, and the mean of a K-means cluster would say which
+//! colors an object has but not where it is. `position_dim > 0` appends a fixed 2-D
+//! sinusoidal encoding of each patch's row and column, the fallback's counterpart of a ViT
+//! position embedding.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -9,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::EncoderError;
 
 /// Settings of the fallback encoder.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PixelPatchConfig {
     /// Patch side in pixels (14 matches DINOv2's grid).
@@ -21,6 +28,24 @@ pub struct PixelPatchConfig {
     /// Seed of the random projection.
     #[serde(default)]
     pub seed: u64,
+    /// Width of the appended 2-D sinusoidal position encoding (a multiple of 4; default 0:
+    /// none). Output width is `dim + position_dim`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub position_dim: usize,
+    /// Amplitude of the position code (default 1). Below 1, K-means on the features splits by
+    /// color before it splits by place, so clusters follow objects rather than image regions.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub position_scale: f32,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
+}
+fn one() -> f32 {
+    1.0
+}
+fn is_one(v: &f32) -> bool {
+    *v == 1.0
 }
 
 fn default_patch() -> usize {
@@ -36,6 +61,8 @@ impl Default for PixelPatchConfig {
             patch: default_patch(),
             dim: default_dim(),
             seed: 0,
+            position_dim: 0,
+            position_scale: 1.0,
         }
     }
 }
@@ -66,6 +93,18 @@ impl PixelPatchConfig {
                 self.patch, self.dim
             )));
         }
+        if !self.position_scale.is_finite() || self.position_scale < 0.0 {
+            return Err(EncoderError::Config(format!(
+                "pixel-patch encoder: position_scale = {} must be finite and >= 0",
+                self.position_scale
+            )));
+        }
+        if !self.position_dim.is_multiple_of(4) {
+            return Err(EncoderError::Config(format!(
+                "pixel-patch encoder: position_dim = {} must be a multiple of 4 (sin and cos per axis)",
+                self.position_dim
+            )));
+        }
         let fan_in = 3 * self.patch * self.patch;
         let mut state = self.seed;
         let std = (1.0 / fan_in as f64).sqrt();
@@ -93,6 +132,32 @@ impl PixelPatchEncoder {
         &self.config
     }
 
+    /// Feature width of the output: `dim + position_dim`.
+    pub fn output_dim(&self) -> usize {
+        self.config.dim + self.config.position_dim
+    }
+
+    /// `[rows·cols, position_dim]`: per axis, `sin` and `cos` of `π·2^k·(i + 0.5)/n` for
+    /// `k < position_dim/4`, so the coarsest frequency spans the image once.
+    fn position_encoding(&self, rows: usize, cols: usize) -> Vec<f32> {
+        let f = self.config.position_dim / 4;
+        let mut out = Vec::with_capacity(rows * cols * 4 * f);
+        for r in 0..rows {
+            for c in 0..cols {
+                for (i, n) in [(r, rows), (c, cols)] {
+                    let x = (i as f64 + 0.5) / n as f64;
+                    for k in 0..f {
+                        let w = std::f64::consts::PI * (1u64 << k) as f64;
+                        let a = self.config.position_scale as f64;
+                        out.push((a * (w * x).sin()) as f32);
+                        out.push((a * (w * x).cos()) as f32);
+                    }
+                }
+            }
+        }
+        out
+    }
+
     /// Patch features, row-major over the grid.
     ///
     /// # Shapes
@@ -113,9 +178,21 @@ impl PixelPatchEncoder {
             .reshape([b, c, gh, p, gw, p])
             .permute([0, 2, 4, 1, 3, 5])
             .reshape([b * gh * gw, c * p * p]);
-        Ok(patches
+        let colors = patches
             .matmul(self.projection.clone())
-            .reshape([b, gh * gw, self.config.dim]))
+            .reshape([b, gh * gw, self.config.dim]);
+        if self.config.position_dim == 0 {
+            return Ok(colors);
+        }
+        let position = Tensor::<3>::from_data(
+            TensorData::new(
+                self.position_encoding(gh, gw),
+                [1, gh * gw, self.config.position_dim],
+            ),
+            &colors.device(),
+        )
+        .expand([b, gh * gw, self.config.position_dim]);
+        Ok(Tensor::cat(vec![colors, position], 2))
     }
 }
 
@@ -152,5 +229,68 @@ mod tests {
             .collect();
         assert_eq!(changed, vec![5]);
         assert!(enc.forward(Tensor::zeros([1, 3, 20, 28], &device)).is_err());
+    }
+
+    #[test]
+    fn position_encoding_is_appended_and_tells_patches_apart() {
+        let device = Device::flex();
+        let config = PixelPatchConfig {
+            patch: 2,
+            dim: 3,
+            seed: 0,
+            position_dim: 8,
+            position_scale: 1.0,
+        };
+        let enc = config.init(&device).unwrap();
+        assert_eq!(enc.output_dim(), 11);
+        // A uniform image: the color features are equal everywhere, the positions are not.
+        let out: Vec<f32> = enc
+            .forward(Tensor::ones([2, 3, 4, 6], &device))
+            .unwrap()
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        assert_eq!(out.len(), 2 * 6 * 11);
+        let token = |b: usize, t: usize| &out[(b * 6 + t) * 11..(b * 6 + t + 1) * 11];
+        for t in 0..6 {
+            assert_eq!(token(0, t)[..3], token(0, 0)[..3]);
+            assert_eq!(
+                token(0, t),
+                token(1, t),
+                "the same for every image of a batch"
+            );
+            for u in 0..t {
+                assert_ne!(token(0, t)[3..], token(0, u)[3..], "patches {t} and {u}");
+            }
+        }
+        // Row 0, column 1 of a 2x3 grid: x = 0.25 for the row, 0.5 for the column.
+        let p = &token(0, 1)[3..];
+        let pi = std::f32::consts::PI;
+        let want = [
+            (pi * 0.25).sin(),
+            (pi * 0.25).cos(),
+            (2.0 * pi * 0.25).sin(),
+            (2.0 * pi * 0.25).cos(),
+            (pi * 0.5).sin(),
+            (pi * 0.5).cos(),
+            (2.0 * pi * 0.5).sin(),
+            (2.0 * pi * 0.5).cos(),
+        ];
+        for (g, w) in p.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{p:?}");
+        }
+        // The default adds nothing and keeps the identity of existing caches.
+        let plain = serde_json::to_string(&PixelPatchConfig::default()).unwrap();
+        assert!(!plain.contains("position_dim"), "{plain}");
+        let bad = PixelPatchConfig {
+            position_dim: 6,
+            ..config
+        };
+        assert!(
+            bad.init(&device)
+                .unwrap_err()
+                .to_string()
+                .contains("multiple of 4")
+        );
     }
 }

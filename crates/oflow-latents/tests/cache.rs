@@ -54,6 +54,8 @@ fn pixel_patch(seed: u64, device: &Device) -> ImageEncoder {
             patch: 14,
             dim: 16,
             seed,
+            position_dim: 0,
+            position_scale: 1.0,
         }),
         device,
     )

@@ -1,12 +1,14 @@
-//! The OFlow policy's joints between models. [`ForesightObjects`] turns the current frame's
-//! latents into the action expert's object tokens: standardize with the foresight
-//! checkpoint's statistics, roll out M frames, de-normalize back to the raw latent space (the
-//! paper clusters raw DINOv2 features), and factorize every predicted frame into its
-//! hierarchical prototypes; [`ForesightObjects::current`] gives the `no-foresight` ablation's
-//! tokens (prototypes of the current frame).
+//! The OFlow policy: a self-contained `policy.safetensors` ([`checkpoint`]) and [`Policy`],
+//! which turns camera images, robot states and instructions into un-normalized 16-step action
+//! chunks with everything inside: the image encoder, the frozen foresight rollout
+//! ([`ForesightObjects`]: standardize, roll out M frames, de-normalize back to the raw latent
+//! space the paper clusters, factorize into hierarchical prototypes), the VL stand-in, the
+//! action expert and the min-max normalization ([`Normalization`]). [`Conditioner`] is the
+//! frozen part shared with the stage-II trainer, so training and inference compute the same
+//! features; [`Variant`] selects the paper's ablations (`no-foresight`, `no-oa`, `plain`).
 //!
-//! What it does not do (yet): load a whole `policy.safetensors`, run the encoder or the VL
-//! stand-in, or normalize actions; those arrive with the policy checkpoint.
+//! What it does not do: train (see `oflow-trainer`), step a simulator, or serve over a
+//! network.
 //!
 //! # Example
 //!
@@ -37,9 +39,16 @@
 //! assert_eq!(tokens.levels, vec![0, 1, 1, 0, 1, 1]);
 //! ```
 
+pub mod checkpoint;
+mod conditioner;
 mod objects;
+mod policy;
+mod spec;
 
+pub use conditioner::{Conditioner, FrozenTimings, pooled_patches};
 pub use objects::ForesightObjects;
+pub use policy::{Inference, Latency, LoadOptions, Policy, PolicyInput};
+pub use spec::{ForesightSpec, MinMax, Normalization, PolicySpec, Variant};
 
 /// What can go wrong.
 #[derive(Debug, thiserror::Error)]
@@ -53,6 +62,29 @@ pub enum PolicyError {
     /// The factorizer.
     #[error(transparent)]
     Factorization(#[from] oflow_factorization::FactorizationError),
+    /// Settings that do not fit together.
+    #[error("invalid policy: {0}")]
+    Config(String),
+    /// An observation with a missing or malformed entry.
+    #[error("observation key '{key}': {message}")]
+    Input {
+        /// The key (`image`, `state`, `instruction`).
+        key: String,
+        /// What was expected.
+        message: String,
+    },
+    /// The policy produced a non-finite action.
+    #[error("non-finite action: {0}")]
+    NonFinite(String),
+    /// The action expert.
+    #[error(transparent)]
+    ActionExpert(#[from] oflow_action_expert::ActionExpertError),
+    /// The VL stand-in.
+    #[error(transparent)]
+    Vl(#[from] oflow_vl::VlError),
+    /// The encoder.
+    #[error(transparent)]
+    Encoder(#[from] oflow_encoder::EncoderError),
     /// A checkpoint lacks what the policy needs.
     #[error("{path}: {message}")]
     Checkpoint {

@@ -95,13 +95,39 @@ impl ForesightObjects {
         current: Tensor<3>,
         rng: &mut ChaCha8Rng,
     ) -> Result<ObjectTokens, PolicyError> {
-        let [b, l, c] = current.dims();
+        let frames = self.rollout_raw(current, rng)?;
+        self.prototypes(frames)
+    }
+
+    /// The M predicted frames in the raw latent space.
+    ///
+    /// # Shapes
+    /// `current`: raw latents `[B, L, C]` → `[B, M, L, C]`.
+    pub fn rollout_raw(
+        &self,
+        current: Tensor<3>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Tensor<4>, PolicyError> {
+        let [_, _, c] = current.dims();
+        if c != self.mean.len() {
+            return Err(PolicyError::Shape(format!(
+                "current latents of width {c}, the foresight model expects {}",
+                self.mean.len()
+            )));
+        }
         let (mean, std) = self.stats(&current.device());
         let history = ((current - mean.clone()) / std.clone()).unsqueeze_dim::<4>(1);
         let predicted = self.model.rollout(history, &self.rollout, rng)?;
-        let m = predicted.dims()[1];
-        let raw = predicted.reshape([b * m, l, c]) * std + mean;
-        self.factorize(raw, b, m)
+        Ok(predicted * std.unsqueeze_dim::<4>(0) + mean.unsqueeze_dim::<4>(0))
+    }
+
+    /// Hierarchical prototypes of every frame.
+    ///
+    /// # Shapes
+    /// `frames`: raw latents `[B, M, L, C]` → tokens `[B, M·ΣK, C]`.
+    pub fn prototypes(&self, frames: Tensor<4>) -> Result<ObjectTokens, PolicyError> {
+        let [b, m, l, c] = frames.dims();
+        self.factorize(frames.reshape([b * m, l, c]), b, m)
     }
 
     /// The `no-foresight` ablation: prototypes of the current frame itself (frame index 0).
@@ -129,6 +155,16 @@ impl ForesightObjects {
                 .flat_map(|_| out.token_levels.iter().copied())
                 .collect(),
         })
+    }
+
+    /// The frozen foresight model.
+    pub fn model(&self) -> &Foresight {
+        &self.model
+    }
+
+    /// Per-channel mean and std the model was trained with.
+    pub fn statistics(&self) -> (&[f32], &[f32]) {
+        (&self.mean, &self.std)
     }
 
     /// Mean and std as `[1, 1, C]`.

@@ -2,7 +2,11 @@
 //! AdamW (weight decay 0 by default), linear warmup then cosine or constant LR, global
 //! gradient-norm clipping, gradient accumulation, an optional EMA of the weights ([`ema`]),
 //! atomic checkpoints every N steps, exact resume (model, EMA, optimizer state and every random
-//! draw), `metrics.jsonl`, and a stop with a clear message on a non-finite loss.
+//! draw), `metrics.jsonl`, and a stop with a clear message on a non-finite loss. Stage II
+//! ([`stage2`]) trains the action expert of a policy on (frame, action chunk) pairs with the
+//! foresight model and the VL stand-in frozen (GR00T's AdamW recipe, Beta(1.5, 1) times,
+//! optional prototype precomputation, `--init` from a pretrained head) and writes a
+//! self-contained `policy.safetensors`; it resumes like stage I.
 //!
 //! What it does not do: parse argv, collect or encode data, or draw progress bars; callers
 //! (the `oflow` CLI, xtask) do that and pass an observer for progress.
@@ -20,6 +24,7 @@
 pub mod ema;
 pub mod schedule;
 pub mod stage1;
+pub mod stage2;
 pub mod tubes;
 
 use std::path::PathBuf;
@@ -65,6 +70,15 @@ pub enum TrainError {
     /// The latent cache failed.
     #[error(transparent)]
     Latents(#[from] oflow_latents::LatentError),
+    /// The policy refused its parts or a checkpoint.
+    #[error(transparent)]
+    Policy(#[from] oflow_policy::PolicyError),
+    /// The action expert refused its input.
+    #[error(transparent)]
+    ActionExpert(#[from] oflow_action_expert::ActionExpertError),
+    /// The VL stand-in refused its input.
+    #[error(transparent)]
+    Vl(#[from] oflow_vl::VlError),
     /// An artifact could not be written.
     #[error(transparent)]
     Artifact(#[from] oflow_core::artifact::ArtifactError),

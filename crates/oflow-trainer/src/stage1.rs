@@ -181,13 +181,13 @@ pub struct TrainSummary {
 }
 
 #[derive(Debug, Serialize, Deserialize)]
-struct TrainerState {
-    step: u64,
-    checkpoint_sha256: String,
-    optimizer_sha256: String,
+pub(crate) struct TrainerState {
+    pub(crate) step: u64,
+    pub(crate) checkpoint_sha256: String,
+    pub(crate) optimizer_sha256: String,
     /// Present when an EMA is kept: the hash of the raw weights file.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    train_weights_sha256: Option<String>,
+    pub(crate) train_weights_sha256: Option<String>,
 }
 
 struct SquaredNorm<'a> {
@@ -218,8 +218,8 @@ impl ModuleVisitor for Scale<'_> {
 }
 
 /// Average accumulated gradients and clip their global norm; returns the norm before clipping.
-fn average_and_clip(
-    model: &Foresight,
+pub(crate) fn average_and_clip<M: Module>(
+    model: &M,
     grads: &mut GradientsParams,
     micro_batches: usize,
     clip: Option<f64>,
@@ -259,7 +259,7 @@ fn optimizer(settings: &TrainSettings) -> ModuleOptimizer {
         .init()
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -409,13 +409,16 @@ struct Restored {
 }
 
 /// Keep only metrics lines up to `step` (a resumed run rewrites what came after).
-fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
+pub(crate) fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(());
     };
     let kept: String = text
         .lines()
-        .filter(|line| serde_json::from_str::<StepReport>(line).is_ok_and(|r| r.step <= step))
+        .filter(|line| {
+            serde_json::from_str::<serde_json::Value>(line)
+                .is_ok_and(|r| r["step"].as_u64().is_some_and(|s| s <= step))
+        })
         .map(|l| format!("{l}\n"))
         .collect();
     write_atomic(path, kept.as_bytes())?;

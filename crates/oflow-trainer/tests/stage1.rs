@@ -52,6 +52,8 @@ fn cache(dir: &Path, length: usize) -> LatentCache {
             patch: 14,
             dim: 8,
             seed: 0,
+            position_dim: 0,
+            position_scale: 1.0,
         }),
         &device,
     )

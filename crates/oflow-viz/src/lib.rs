@@ -34,7 +34,7 @@ pub mod plot;
 
 pub use image::{CATEGORICAL, Image, categorical, panel_grid};
 pub use pca::{Pca, RgbRange};
-pub use plot::{LinePlot, Series};
+pub use plot::{Bar, BarChart, LinePlot, Series};
 
 /// Visualization errors.
 #[derive(Debug, thiserror::Error)]

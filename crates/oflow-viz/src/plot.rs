@@ -1,6 +1,6 @@
-//! Line plots for training curves: axes, tick labels, a title and a legend drawn with an 8×8
-//! bitmap font, optional log-scale y axis. Enough for a loss curve a person can read; not a
-//! general plotting library.
+//! Line plots for training curves and grouped bar charts with interval whiskers for success
+//! rates: axes, tick labels, a title and a legend drawn with an 8×8 bitmap font, optional
+//! log-scale y axis. Enough for a figure a person can read; not a general plotting library.
 
 use font8x8::UnicodeFonts;
 
@@ -231,6 +231,119 @@ impl LinePlot {
     }
 }
 
+/// One bar of a [`BarChart`] group: a value in [0, 1] and its interval.
+#[derive(Debug, Clone, Copy)]
+pub struct Bar {
+    /// Height (e.g. a success rate).
+    pub value: f64,
+    /// Lower and upper end of the whisker (e.g. a 95 % interval).
+    pub interval: (f64, f64),
+}
+
+/// Grouped bars on a [0, 1] axis: one group per category (task), one colored bar per series
+/// (variant) in each group.
+#[derive(Debug, Clone)]
+pub struct BarChart {
+    /// Title above the axes.
+    pub title: String,
+    /// Label of the y axis.
+    pub y_label: String,
+    /// Group labels under the x axis.
+    pub groups: Vec<String>,
+    /// Series names and colors (legend order).
+    pub series: Vec<(String, [u8; 3])>,
+    /// `bars[g][s]`: group `g`, series `s` (missing bars are skipped).
+    pub bars: Vec<Vec<Option<Bar>>>,
+}
+
+impl BarChart {
+    /// Render to a `width × height` image (white background).
+    pub fn render(&self, width: usize, height: usize) -> Image {
+        let mut image = Image::filled(width, height, [255, 255, 255]);
+        let (left, right, top, bottom) = (60usize, 20usize, 40usize, 40usize);
+        let pw = width.saturating_sub(left + right).max(1);
+        let ph = height.saturating_sub(top + bottom).max(1);
+        draw_text(&mut image, left, 12, &self.title, INK, 2);
+        let sy = |v: f64| top as f64 + (1.0 - v.clamp(0.0, 1.0)) * ph as f64;
+        for k in 0..=4 {
+            let v = k as f64 / 4.0;
+            line(
+                &mut image,
+                (left as f64, sy(v)),
+                ((left + pw) as f64, sy(v)),
+                GRID,
+            );
+            let label = format!("{:.0}%", v * 100.0);
+            draw_text(
+                &mut image,
+                left.saturating_sub(8 * label.len() + 6),
+                sy(v) as usize - 4,
+                &label,
+                INK,
+                1,
+            );
+        }
+        let groups = self.groups.len().max(1);
+        let group_w = pw as f64 / groups as f64;
+        let n = self.series.len().max(1);
+        let bar_w = group_w * 0.8 / n as f64;
+        for (g, name) in self.groups.iter().enumerate() {
+            let x0 = left as f64 + g as f64 * group_w + group_w * 0.1;
+            for (s, (_, color)) in self.series.iter().enumerate() {
+                let Some(Some(bar)) = self.bars.get(g).and_then(|b| b.get(s)) else {
+                    continue;
+                };
+                let (bx0, bx1) = (x0 + s as f64 * bar_w, x0 + (s as f64 + 0.85) * bar_w);
+                let (y_top, y_base) = (sy(bar.value), sy(0.0));
+                for x in bx0.round() as usize..bx1.round() as usize {
+                    for y in y_top.round() as usize..y_base.round() as usize {
+                        put(&mut image, x, y, *color);
+                    }
+                }
+                let mid = (bx0 + bx1) / 2.0;
+                let (lo, hi) = (sy(bar.interval.0), sy(bar.interval.1));
+                line(&mut image, (mid, lo), (mid, hi), INK);
+                line(&mut image, (mid - 3.0, lo), (mid + 3.0, lo), INK);
+                line(&mut image, (mid - 3.0, hi), (mid + 3.0, hi), INK);
+            }
+            let label: String = name.chars().take((group_w / 8.0) as usize).collect();
+            let cx = left as f64 + (g as f64 + 0.5) * group_w;
+            draw_text(
+                &mut image,
+                (cx as usize).saturating_sub(4 * label.len()),
+                top + ph + 8,
+                &label,
+                INK,
+                1,
+            );
+        }
+        line(
+            &mut image,
+            (left as f64, top as f64),
+            (left as f64, sy(0.0)),
+            INK,
+        );
+        line(
+            &mut image,
+            (left as f64, sy(0.0)),
+            ((left + pw) as f64, sy(0.0)),
+            INK,
+        );
+        draw_text(&mut image, 4, top.saturating_sub(14), &self.y_label, INK, 1);
+        let mut x = left + 8;
+        for (name, color) in &self.series {
+            for dx in 0..10 {
+                for dy in 0..8 {
+                    put(&mut image, x + dx, height - 14 + dy, *color);
+                }
+            }
+            draw_text(&mut image, x + 14, height - 14, name, INK, 1);
+            x += 14 + 8 * name.len() + 16;
+        }
+        image
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -265,5 +378,41 @@ mod tests {
             ..plot
         };
         assert_eq!(empty.render(200, 100).width, 200);
+    }
+
+    #[test]
+    fn bars_are_as_tall_as_their_values() {
+        let chart = BarChart {
+            title: "success".into(),
+            y_label: "success".into(),
+            groups: vec!["reach".into(), "push".into()],
+            series: vec![("a".into(), [200, 0, 0]), ("b".into(), [0, 0, 200])],
+            bars: vec![
+                vec![
+                    Some(Bar {
+                        value: 1.0,
+                        interval: (0.9, 1.0),
+                    }),
+                    Some(Bar {
+                        value: 0.25,
+                        interval: (0.1, 0.4),
+                    }),
+                ],
+                vec![
+                    None,
+                    Some(Bar {
+                        value: 0.5,
+                        interval: (0.4, 0.6),
+                    }),
+                ],
+            ],
+        };
+        let image = chart.render(400, 300);
+        let count = |c: [u8; 3]| image.rgb.chunks_exact(3).filter(|p| *p == c).count();
+        // Series a: one full bar (plus its legend swatch); b: a quarter and a half bar.
+        let (red, blue) = (count([200, 0, 0]), count([0, 0, 200]));
+        assert!(red > 0 && blue > 0);
+        let ratio = (blue - 80) as f64 / (red - 80) as f64;
+        assert!((ratio - 0.75).abs() < 0.1, "{red} {blue} {ratio}");
     }
 }

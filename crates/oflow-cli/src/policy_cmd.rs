@@ -1,0 +1,585 @@
+//! `oflow train-policy` (stage II: open the data and the frozen foresight checkpoint, train
+//! the action expert, write `policy.safetensors`) and `oflow eval` (closed-loop success in
+//! the simulator, many episodes stepped in lockstep with batched policy calls).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use oflow_data::LeRobotDataset;
+use oflow_encoder::{ImageEncoder, RgbRef};
+use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
+use oflow_policy::{Latency, LoadOptions, Policy, PolicyInput};
+use oflow_sim::{Env, EnvConfig, Perturbation, PerturbationKind, STATE_DIM};
+use oflow_trainer::stage2::{
+    Frozen, PolicyData, PolicyRunOptions, PolicyTemplate, PolicyTrainConfig, PolicyTrainSettings,
+    STATE_FILE, load_foresight, train_policy,
+};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+/// `[data]` of a stage-II config; absent: the dataset and latent cache of the foresight run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyDataSection {
+    /// A LeRobot dataset (relative paths: to the config file).
+    pub dataset: Option<PathBuf>,
+    /// Its latent cache (default `RUN/latents`, built with the foresight run's encoder).
+    pub cache: Option<PathBuf>,
+    /// Camera to encode when the dataset has several.
+    pub camera: Option<String>,
+}
+
+/// `[foresight]`: the frozen stage-I checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ForesightSection {
+    /// `foresight.safetensors` (relative: to the config file; `--foresight` overrides it).
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// A whole stage-II config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyRunConfig {
+    /// Data (optional).
+    #[serde(default)]
+    pub data: PolicyDataSection,
+    /// The foresight checkpoint.
+    #[serde(default)]
+    pub foresight: ForesightSection,
+    /// The policy to build.
+    pub policy: PolicyTemplate,
+    /// Optimization.
+    pub train: PolicyTrainSettings,
+}
+
+impl PolicyRunConfig {
+    fn load(path: &Path) -> Result<Self> {
+        let mut config: Self = oflow_core::config::load_toml(path)?;
+        let base = path.parent().unwrap_or(Path::new(""));
+        for p in [
+            &mut config.data.dataset,
+            &mut config.data.cache,
+            &mut config.foresight.checkpoint,
+        ]
+        .into_iter()
+        .flatten()
+        {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        }
+        if config.data.cache.is_some() && config.data.dataset.is_none() {
+            bail!(
+                "{}: [data] names a cache but no dataset; give both, or neither to use the foresight run's",
+                path.display()
+            );
+        }
+        Ok(config)
+    }
+}
+
+#[derive(Args)]
+pub struct TrainPolicyArgs {
+    /// Stage-II config (configs/smoke-policy.toml, configs/demo-policy.toml).
+    #[arg(long)]
+    config: PathBuf,
+    /// Run folder (default: `runs/<config name>`).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// The frozen foresight checkpoint (overrides `[foresight] checkpoint`).
+    #[arg(long)]
+    foresight: Option<PathBuf>,
+    /// For a `plain` policy without --foresight: the encoder of the latents (a TOML file with
+    /// an `[encoder]` table, e.g. configs/encoders/pixel-patch.toml).
+    #[arg(long)]
+    encoder: Option<PathBuf>,
+    /// Start the action expert from this policy file (the paper fine-tunes a pretrained head).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Train on this LeRobot dataset (overrides `[data] dataset`).
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Its latent cache (overrides `[data] cache`; built if missing).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Override `[policy] variant` (oflow, no-foresight, no-oa, plain).
+    #[arg(long)]
+    variant: Option<String>,
+    /// Override `[train] steps`.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Override `[train] lr` (fine-tuning from --init usually wants GR00T's 1e-4).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Override `[train] precompute`.
+    #[arg(long)]
+    precompute: Option<bool>,
+    /// Continue the run in --run-dir from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+/// The dataset and cache of stage II: the config's, or those of the foresight run.
+fn data_paths(
+    config: &PolicyRunConfig,
+    foresight: Option<&Path>,
+    run_dir: &Path,
+) -> Result<(PathBuf, PathBuf)> {
+    if let Some(dataset) = &config.data.dataset {
+        let cache = config
+            .data
+            .cache
+            .clone()
+            .unwrap_or_else(|| run_dir.join("latents"));
+        return Ok((dataset.clone(), cache));
+    }
+    let Some(foresight) = foresight else {
+        bail!("without a foresight checkpoint, name the data: --dataset DIR (and --cache DIR)");
+    };
+    let metadata = oflow_foresight::checkpoint::read_metadata(foresight)?;
+    let stage1: serde_json::Value = serde_json::from_str(
+        metadata
+            .get(oflow_foresight::checkpoint::KEY_CONFIG)
+            .map(String::as_str)
+            .unwrap_or("{}"),
+    )
+    .with_context(|| format!("{}: oflow.config", foresight.display()))?;
+    let dir = foresight.parent().unwrap_or(Path::new("."));
+    let path = |key: &str, default: &str| {
+        stage1["data"][key]
+            .as_str()
+            .map(PathBuf::from)
+            .unwrap_or_else(|| dir.join(default))
+    };
+    Ok((path("dataset", "data"), path("cache", "latents")))
+}
+
+pub fn train(args: TrainPolicyArgs) -> Result<()> {
+    let mut config = PolicyRunConfig::load(&args.config)?;
+    if let Some(v) = &args.variant {
+        config.policy.variant = v.parse()?;
+    }
+    if let Some(steps) = args.steps {
+        config.train.steps = steps;
+    }
+    if let Some(lr) = args.lr {
+        config.train.lr = lr;
+    }
+    if let Some(p) = args.precompute {
+        config.train.precompute = p;
+    }
+    if let Some(f) = &args.foresight {
+        config.foresight.checkpoint = Some(f.clone());
+    }
+    if let Some(d) = &args.dataset {
+        config.data.dataset = Some(d.clone());
+        config.data.cache = args.cache.clone();
+    } else if args.cache.is_some() {
+        bail!("--cache needs --dataset (the dataset the cache was made from)");
+    }
+    let foresight_path = config.foresight.checkpoint.clone();
+    let plain_encoder = match (&foresight_path, config.policy.variant, &args.encoder) {
+        (Some(_), _, _) => None,
+        (None, oflow_policy::Variant::Plain, Some(file)) => {
+            Some(oflow_encoder::EncoderSpec::from_file(file)?)
+        }
+        _ => bail!(
+            "{}: no foresight checkpoint: pass --foresight RUN/foresight.safetensors or set [foresight] checkpoint (a plain policy may instead name --encoder FILE and --dataset DIR)",
+            args.config.display()
+        ),
+    };
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+        let stem = args
+            .config
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "policy".into());
+        PathBuf::from("runs").join(stem)
+    });
+    if !args.resume && run_dir.join(STATE_FILE).exists() {
+        bail!(
+            "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
+            run_dir.display()
+        );
+    }
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let device = oflow_core::device::parse_device(&args.device)?;
+    if let Some(path) = &foresight_path {
+        // Refuse a wrong file before its folder is searched for data.
+        let metadata = oflow_foresight::checkpoint::read_metadata(path)?;
+        let kind = metadata
+            .get(oflow_foresight::checkpoint::KEY_KIND)
+            .map_or("", String::as_str);
+        if kind != oflow_foresight::checkpoint::KIND {
+            bail!(
+                "{}: oflow.kind is '{kind}', expected 'foresight': --foresight takes a stage-I checkpoint (RUN/foresight.safetensors)",
+                path.display()
+            );
+        }
+    }
+    let (dataset_dir, cache_dir) = data_paths(&config, foresight_path.as_deref(), &run_dir)?;
+    let dataset = LeRobotDataset::open(&dataset_dir)?;
+    let cache = if cache_dir.exists() {
+        LatentCache::open(&cache_dir)?
+    } else {
+        // A dataset of its own: encode it with the foresight run's encoder.
+        let spec = match (&plain_encoder, &foresight_path) {
+            (Some(spec), _) => spec.clone(),
+            (None, Some(path)) => {
+                let metadata = oflow_foresight::checkpoint::read_metadata(path)?;
+                let stage1: serde_json::Value = serde_json::from_str(
+                    metadata
+                        .get(oflow_foresight::checkpoint::KEY_CONFIG)
+                        .map(String::as_str)
+                        .unwrap_or("{}"),
+                )?;
+                serde_json::from_value(stage1["encoder"].clone())
+                    .with_context(|| format!("{}: oflow.config.encoder", path.display()))?
+            }
+            (None, None) => unreachable!("checked above"),
+        };
+        let encoder = ImageEncoder::from_spec(&spec, &device)?;
+        let options = EncodeOptions {
+            camera: config.data.camera.clone(),
+            dtype: LatentDtype::F16,
+            ..Default::default()
+        };
+        let bar = crate::progress(dataset.num_frames() as u64, "encode");
+        encode_dataset(&dataset, &encoder, &device, &cache_dir, &options, |p| {
+            bar.set_position(p.frames_done as u64)
+        })?;
+        bar.finish_and_clear();
+        LatentCache::open(&cache_dir)?
+    };
+    let stage = PolicyTrainConfig {
+        policy: config.policy.clone(),
+        train: config.train.clone(),
+    };
+    let data = PolicyData::new(&dataset, cache, config.policy.head.action_horizon)?;
+    let frozen = match (&foresight_path, plain_encoder) {
+        (Some(path), _) => load_foresight(
+            path,
+            config.policy.factorizer.clone(),
+            data.cache(),
+            &device,
+        )?,
+        (None, Some(spec)) => Frozen::encoder_only(spec, data.cache(), &device)?,
+        (None, None) => unreachable!("checked above"),
+    };
+    eprintln!(
+        "stage II: variant {}, {} training frames from {}, foresight {}",
+        config.policy.variant.name(),
+        data.len(),
+        dataset_dir.display(),
+        frozen
+            .foresight
+            .as_ref()
+            .map_or("none".to_string(), |f| format!(
+                "{} (sha256 {})",
+                f.path.display(),
+                &f.sha256[..12]
+            ))
+    );
+    let resolved = toml::to_string_pretty(&config).context("serializing the resolved config")?;
+    if !args.resume {
+        oflow_core::artifact::write_atomic(&run_dir.join("config.toml"), resolved.as_bytes())?;
+    }
+    let bar = crate::progress(config.train.steps, "train");
+    let summary = train_policy(
+        &stage,
+        serde_json::to_value(&config)?,
+        &data,
+        &frozen,
+        &run_dir,
+        &device,
+        &PolicyRunOptions {
+            resume: args.resume,
+            init: args.init.clone(),
+            stop_after: None,
+        },
+        |r| {
+            bar.set_position(r.step);
+            bar.set_message(format!("loss {:.4} lr {:.2e}", r.loss, r.lr));
+        },
+    )?;
+    bar.finish_and_clear();
+    let per_step = summary.train_s / summary.steps_run.max(1) as f64;
+    eprintln!(
+        "trained {} steps ({:.1} s, {:.1} ms/step; precompute {:.1} s), final loss {:.4}; wrote {}",
+        summary.steps,
+        summary.train_s,
+        per_step * 1e3,
+        summary.precompute_s,
+        summary.final_loss,
+        summary.checkpoint.display()
+    );
+    let timing = json!({
+        "variant": config.policy.variant.name(),
+        "precompute": config.train.precompute,
+        "precompute_s": summary.precompute_s,
+        "train_s": summary.train_s,
+        "steps": summary.steps_run,
+        "ms_per_step": per_step * 1e3,
+        "final_loss": summary.final_loss,
+    });
+    oflow_core::artifact::write_atomic(
+        &run_dir.join("timing.json"),
+        serde_json::to_string_pretty(&timing)?.as_bytes(),
+    )?;
+    crate::plot::loss_curve_titled(
+        &run_dir.join("metrics.jsonl"),
+        &run_dir.join("loss.png"),
+        &format!(
+            "stage II: action-expert loss ({})",
+            config.policy.variant.name()
+        ),
+    )?;
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// A policy (RUN/policy.safetensors).
+    #[arg(long)]
+    policy: PathBuf,
+    /// Task name, a comma-separated list, or `all`.
+    #[arg(long)]
+    task: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// First episode seed (episode k uses seed + k; demonstrations use seeds from 0).
+    #[arg(long, default_value_t = 10_000)]
+    seed: u64,
+    /// Perturbation axis: camera, robot, language, light, background, noise, layout.
+    #[arg(long)]
+    perturbation: Option<String>,
+    /// Perturbation strength (0 none, 1 the documented full range).
+    #[arg(long, default_value_t = 1.0)]
+    strength: f32,
+    /// Actions executed per predicted chunk before the policy is asked again.
+    #[arg(long, default_value_t = 8)]
+    exec_horizon: usize,
+    /// Rendered image side (the training data's; default 112, the simulator's).
+    #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
+    image_size: u32,
+    /// Write GIFs of the first N episodes of each task into --gif-dir.
+    #[arg(long, default_value_t = 0)]
+    gifs: usize,
+    /// Folder for the GIFs.
+    #[arg(long)]
+    gif_dir: Option<PathBuf>,
+    /// Redirect the DINOv2 weights folder recorded in the policy.
+    #[arg(long)]
+    encoder_weights: Option<PathBuf>,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+/// Mean per-call latency over a run.
+#[derive(Default)]
+struct LatencyMean {
+    sum: Latency,
+    calls: usize,
+    observations: usize,
+}
+
+impl LatencyMean {
+    fn report(&self) -> serde_json::Value {
+        let n = self.calls.max(1) as f64;
+        let s = &self.sum;
+        json!({
+            "calls": self.calls,
+            "mean_batch": self.observations as f64 / n,
+            "per_call_ms": {
+                "encode": s.encode_ms / n, "foresight": s.foresight_ms / n,
+                "factorize": s.factorize_ms / n, "vl": s.vl_ms / n,
+                "action": s.action_ms / n, "total": s.total_ms / n,
+            },
+        })
+    }
+}
+
+pub fn eval(args: EvalArgs) -> Result<()> {
+    if args.exec_horizon == 0 {
+        bail!("--exec-horizon must be at least 1");
+    }
+    if args.gifs > 0 && args.gif_dir.is_none() {
+        bail!("--gifs {} needs --gif-dir DIR", args.gifs);
+    }
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let policy = Policy::load(
+        &args.policy,
+        &LoadOptions {
+            encoder_weights: args.encoder_weights.clone(),
+            expect_foresight: None,
+        },
+        &device,
+    )?;
+    if policy.state_dim() != STATE_DIM || policy.action_dim() != 3 {
+        bail!(
+            "{}: the policy takes {} state values and gives {} action values, the simulator has {STATE_DIM} and 3",
+            args.policy.display(),
+            policy.state_dim(),
+            policy.action_dim()
+        );
+    }
+    if args.exec_horizon > policy.horizon() {
+        bail!(
+            "--exec-horizon {} exceeds the policy's chunk of {} actions",
+            args.exec_horizon,
+            policy.horizon()
+        );
+    }
+    let tasks = crate::sim_cmd::parse_tasks(&args.task)?;
+    let perturbation = args
+        .perturbation
+        .as_deref()
+        .map(|p| -> Result<Perturbation> {
+            Ok(Perturbation::new(
+                p.parse::<PerturbationKind>()?,
+                args.strength,
+            ))
+        })
+        .transpose()?;
+    let mut per_task = serde_json::Map::new();
+    let (mut total, mut total_ok) = (0usize, 0usize);
+    let mut latency = LatencyMean::default();
+    let bar = crate::progress((tasks.len() * args.episodes) as u64, "eval");
+    for task in &tasks {
+        let configs: Vec<EnvConfig> = (0..args.episodes)
+            .map(|k| {
+                let c =
+                    EnvConfig::new(*task, args.seed + k as u64).with_image_size(args.image_size);
+                match perturbation {
+                    Some(p) => c.with_perturbation(p),
+                    None => c,
+                }
+            })
+            .collect();
+        let mut envs = configs
+            .iter()
+            .map(|c| Env::new(c.clone()))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut frames: Vec<Vec<oflow_sim::Image>> = vec![Vec::new(); args.gifs.min(envs.len())];
+        for (k, f) in frames.iter_mut().enumerate() {
+            f.push(envs[k].render());
+        }
+        let mut call = 0u64;
+        loop {
+            let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].done()).collect();
+            if active.is_empty() {
+                break;
+            }
+            let observations: Vec<_> = active.iter().map(|&i| envs[i].observation()).collect();
+            let inputs: Vec<PolicyInput<'_>> = observations
+                .iter()
+                .map(|o| PolicyInput {
+                    image: RgbRef {
+                        width: o.image.width,
+                        height: o.image.height,
+                        data: &o.image.rgb,
+                    },
+                    state: &o.state,
+                    instruction: &o.instruction,
+                })
+                .collect();
+            let out = policy.infer(&inputs, args.seed ^ (call << 20) ^ task_salt(task.name()))?;
+            call += 1;
+            latency.sum.add(&out.latency);
+            latency.calls += 1;
+            latency.observations += inputs.len();
+            for (chunk, &i) in out.actions.iter().zip(&active) {
+                for action in chunk.chunks_exact(3).take(args.exec_horizon) {
+                    if envs[i].done() {
+                        break;
+                    }
+                    envs[i].step([action[0], action[1], action[2]])?;
+                    if let Some(f) = frames.get_mut(i) {
+                        f.push(envs[i].render());
+                    }
+                }
+                if envs[i].done() {
+                    bar.inc(1);
+                }
+            }
+        }
+        let ok = envs.iter().filter(|e| e.success()).count();
+        let steps: u64 = envs.iter().map(|e| e.step_count() as u64).sum();
+        if let Some(dir) = &args.gif_dir {
+            std::fs::create_dir_all(dir)?;
+            for (k, f) in frames.iter().enumerate() {
+                let tag = if envs[k].success() { "ok" } else { "fail" };
+                crate::sim_cmd::write_gif(
+                    &dir.join(format!("{}_{k:02}_{tag}.gif", task.name())),
+                    f,
+                )?;
+            }
+        }
+        let n = args.episodes;
+        let (lo, hi) = oflow_core::eval::wilson_interval(ok, n);
+        let rate = ok as f64 / n.max(1) as f64;
+        bar.suspend(|| {
+            if !args.json {
+                eprintln!(
+                    "{:<14} success {:5.1} % [{:.1}, {:.1}] over {n} episodes, mean {:.1} steps",
+                    task.name(),
+                    100.0 * rate,
+                    100.0 * lo,
+                    100.0 * hi,
+                    steps as f64 / n.max(1) as f64
+                );
+            }
+        });
+        per_task.insert(
+            task.name().into(),
+            json!({"success": rate, "ci95": [lo, hi], "episodes": n, "successes": ok,
+                   "mean_steps": steps as f64 / n.max(1) as f64}),
+        );
+        total += n;
+        total_ok += ok;
+    }
+    bar.finish_and_clear();
+    let (lo, hi) = oflow_core::eval::wilson_interval(total_ok, total);
+    let report = json!({
+        "policy": args.policy.display().to_string(),
+        "variant": policy.spec().variant.name(),
+        "perturbation": perturbation.map(|p| p.kind.name()),
+        "strength": perturbation.map(|p| p.strength),
+        "exec_horizon": args.exec_horizon,
+        "seed": args.seed,
+        "tasks": per_task,
+        "success": total_ok as f64 / total.max(1) as f64,
+        "ci95": [lo, hi],
+        "episodes": total,
+        "latency": latency.report(),
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        eprintln!(
+            "all tasks     success {:5.1} % [{:.1}, {:.1}] over {total} episodes; {:.0} ms per batched call",
+            100.0 * total_ok as f64 / total.max(1) as f64,
+            100.0 * lo,
+            100.0 * hi,
+            latency.sum.total_ms / latency.calls.max(1) as f64
+        );
+    }
+    Ok(())
+}
+
+/// Different tasks draw different policy noise for the same call index.
+fn task_salt(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
+}

@@ -1,0 +1,176 @@
+//! The frozen part of a policy: from raw encoder latents (and instructions) to what the
+//! action expert is conditioned on. The trainer and [`crate::Policy`] both go through
+//! [`Conditioner`], so training features and inference features are computed by one code
+//! path (the trainer may compute them once per frame and keep them).
+
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor};
+use oflow_action_expert::ObjectTokens;
+use oflow_vl::{StandIn, VlTokens};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{ForesightObjects, PolicyError, PolicySpec, Variant};
+
+/// Time spent in the frozen stages of one call, in milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrozenTimings {
+    /// Foresight rollout.
+    pub foresight_ms: f64,
+    /// K-means factorization (or patch pooling for `no-oa`).
+    pub factorize_ms: f64,
+}
+
+/// VL stand-in plus the variant's object tokens.
+#[derive(Debug, Clone)]
+pub struct Conditioner {
+    variant: Variant,
+    grid: [usize; 2],
+    patch_pool: usize,
+    vl: StandIn,
+    objects: Option<ForesightObjects>,
+}
+
+impl Conditioner {
+    /// Build the frozen stages of `spec`; `objects` is the foresight model with its statistics
+    /// and the factorizer (required unless the variant is `plain`).
+    pub fn new(
+        spec: &PolicySpec,
+        objects: Option<ForesightObjects>,
+        device: &Device,
+    ) -> Result<Self, PolicyError> {
+        spec.validate()?;
+        if spec.variant != Variant::Plain && objects.is_none() {
+            return Err(PolicyError::Config(format!(
+                "variant '{}' needs the foresight model and factorizer",
+                spec.variant.name()
+            )));
+        }
+        Ok(Self {
+            variant: spec.variant,
+            grid: spec.grid,
+            patch_pool: spec.patch_pool,
+            vl: StandIn::new(spec.vl.clone(), device),
+            objects,
+        })
+    }
+
+    /// The variant.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+
+    /// The foresight model with its factorizer, when the variant has one.
+    pub fn foresight(&self) -> Option<&ForesightObjects> {
+        self.objects.as_ref()
+    }
+
+    /// ψ of a batch: pooled current-frame tokens and hashed instruction words.
+    ///
+    /// # Shapes
+    /// `latents`: raw `[B, L, C]` → tokens `[B, T, V]` with mask `[B, T]`.
+    pub fn vl(&self, latents: Tensor<3>, instructions: &[&str]) -> Result<VlTokens, PolicyError> {
+        Ok(self.vl.encode(latents, self.grid, instructions)?)
+    }
+
+    /// The variant's object tokens (`None` for `plain`).
+    ///
+    /// # Shapes
+    /// `latents`: raw `[B, L, C]` → tokens `[B, N, C]`: `oflow` N = M·ΣK, `no-foresight`
+    /// N = ΣK, `no-oa` N = M·L/pool².
+    pub fn objects(
+        &self,
+        latents: Tensor<3>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Option<ObjectTokens>, FrozenTimings), PolicyError> {
+        let mut timings = FrozenTimings::default();
+        let Some(objects) = &self.objects else {
+            return Ok((None, timings));
+        };
+        let tokens = match self.variant {
+            Variant::Plain => return Ok((None, timings)),
+            Variant::NoForesight => {
+                let start = Instant::now();
+                let t = objects.current(latents)?;
+                timings.factorize_ms = elapsed_ms(start, &t.tokens);
+                t
+            }
+            Variant::Oflow => {
+                let start = Instant::now();
+                let frames = objects.rollout_raw(latents, rng)?;
+                timings.foresight_ms = elapsed_ms4(start, &frames);
+                let start = Instant::now();
+                let t = objects.prototypes(frames)?;
+                timings.factorize_ms = elapsed_ms(start, &t.tokens);
+                t
+            }
+            Variant::NoOa => {
+                let start = Instant::now();
+                let frames = objects.rollout_raw(latents, rng)?;
+                timings.foresight_ms = elapsed_ms4(start, &frames);
+                let start = Instant::now();
+                let t = pooled_patches(frames, self.grid, self.patch_pool);
+                timings.factorize_ms = elapsed_ms(start, &t.tokens);
+                t
+            }
+        };
+        Ok((Some(tokens), timings))
+    }
+}
+
+/// `no-oa`'s tokens: every predicted patch, average-pooled over `pool × pool` patches.
+///
+/// # Shapes
+/// `frames`: `[B, M, rows·cols, C]` → `[B, M·(rows/pool)·(cols/pool), C]`, level 0.
+pub fn pooled_patches(frames: Tensor<4>, grid: [usize; 2], pool: usize) -> ObjectTokens {
+    let [b, m, _, c] = frames.dims();
+    let [rows, cols] = grid;
+    let (r, q) = (rows / pool, cols / pool);
+    let tokens = if pool == 1 {
+        frames.reshape([b, m * rows * cols, c])
+    } else {
+        frames
+            .reshape([b * m, r, pool, q, pool, c])
+            .mean_dim(4)
+            .mean_dim(2)
+            .reshape([b, m * r * q, c])
+    };
+    let per = r * q;
+    ObjectTokens {
+        tokens,
+        frames: (0..m).flat_map(|f| std::iter::repeat_n(f, per)).collect(),
+        levels: vec![0; m * per],
+    }
+}
+
+// Reading one value waits for the backend, so a timing covers the work, not its enqueueing.
+fn elapsed_ms(start: Instant, t: &Tensor<3>) -> f64 {
+    let _ = t.clone().slice([0..1, 0..1, 0..1]).into_data();
+    start.elapsed().as_secs_f64() * 1e3
+}
+
+fn elapsed_ms4(start: Instant, t: &Tensor<4>) -> f64 {
+    let _ = t.clone().slice([0..1, 0..1, 0..1, 0..1]).into_data();
+    start.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    #[test]
+    fn pooled_patches_average_each_block_of_each_frame() {
+        let device = Device::flex();
+        // One sample, 2 frames, a 2x2 grid, width 1: values 0..8.
+        let values: Vec<f32> = (0..8).map(|v| v as f32).collect();
+        let frames = Tensor::<4>::from_data(TensorData::new(values, [1, 2, 4, 1]), &device);
+        let pooled = pooled_patches(frames.clone(), [2, 2], 2);
+        let got: Vec<f32> = pooled.tokens.into_data().try_to_vec().unwrap();
+        assert_eq!(got, vec![1.5, 5.5]);
+        assert_eq!((pooled.frames, pooled.levels), (vec![0, 1], vec![0, 0]));
+        let all = pooled_patches(frames, [2, 2], 1);
+        assert_eq!(all.tokens.dims(), [1, 8, 1]);
+        assert_eq!(all.frames, vec![0, 0, 0, 0, 1, 1, 1, 1]);
+    }
+}

@@ -1,0 +1,313 @@
+//! What a policy is made of, as stored in `oflow.config` of `policy.safetensors`: the variant,
+//! the action-head architecture, the factorizer, the VL stand-in, the encoder, the frozen
+//! foresight model's architecture and rollout, and the robot's state and action widths.
+//! Also the min-max normalization of states and actions.
+
+use oflow_action_expert::{ActionHeadConfig, ObjectBranchConfig};
+use oflow_encoder::EncoderSpec;
+use oflow_factorization::FactorizerConfig;
+use oflow_foresight::{ForesightConfig, RolloutConfig};
+use oflow_vl::StandInConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::PolicyError;
+
+/// Which object tokens the action expert attends to (the paper's ablations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// Full OFlow: hierarchical prototypes of the M predicted frames.
+    #[default]
+    Oflow,
+    /// Prototypes of the current frame instead of predicted frames.
+    NoForesight,
+    /// Every predicted patch token (optionally pooled) instead of prototypes.
+    NoOa,
+    /// No object branch: the plain GR00T-style head (the stand-in for a pretrained VLA).
+    Plain,
+}
+
+impl Variant {
+    /// All variants in report order.
+    pub const ALL: [Variant; 4] = [
+        Variant::Oflow,
+        Variant::NoForesight,
+        Variant::NoOa,
+        Variant::Plain,
+    ];
+
+    /// The name used in configs, reports and `results.json`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Variant::Oflow => "oflow",
+            Variant::NoForesight => "no-foresight",
+            Variant::NoOa => "no-oa",
+            Variant::Plain => "plain",
+        }
+    }
+
+    /// Whether the variant rolls out the foresight model.
+    pub fn uses_foresight(&self) -> bool {
+        matches!(self, Variant::Oflow | Variant::NoOa)
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Variant::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .ok_or_else(|| {
+                PolicyError::Config(format!(
+                    "unknown variant '{s}': expected oflow, no-foresight, no-oa or plain"
+                ))
+            })
+    }
+}
+
+/// The frozen stage-I model a policy rolls out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ForesightSpec {
+    /// Architecture.
+    pub model: ForesightConfig,
+    /// M frames, T steps.
+    pub rollout: RolloutConfig,
+    /// Per-channel latent mean it was trained with.
+    pub mean: Vec<f32>,
+    /// Per-channel latent std it was trained with.
+    pub std: Vec<f32>,
+}
+
+/// Everything needed to rebuild a policy's modules (weights aside).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpec {
+    /// Which object tokens.
+    pub variant: Variant,
+    /// The action expert; its `objects` branch must fit the variant ([`PolicySpec::validate`]).
+    pub head: ActionHeadConfig,
+    /// Granularity levels of the prototypes (oflow, no-foresight).
+    pub factorizer: FactorizerConfig,
+    /// `no-oa`: average-pool predicted patch tokens over `patch_pool × patch_pool` patches.
+    pub patch_pool: usize,
+    /// The frozen VL stand-in.
+    pub vl: StandInConfig,
+    /// The image encoder (DINOv2 weights referenced by path; their hash is in the identity).
+    pub encoder: EncoderSpec,
+    /// Patch grid of the encoder at the training image size.
+    pub grid: [usize; 2],
+    /// The frozen foresight model (absent for `plain`).
+    pub foresight: Option<ForesightSpec>,
+    /// Real state values per observation (padded to `head.max_state_dim`).
+    pub state_dim: usize,
+    /// Real action values per step (padded to `head.action_dim`).
+    pub action_dim: usize,
+    /// Embodiment slot of the category-specific layers.
+    pub embodiment: usize,
+}
+
+impl PolicySpec {
+    /// The object branch the head needs for this variant.
+    pub fn object_branch(&self) -> Option<ObjectBranchConfig> {
+        let latent_dim = self.vl.encoder_dim;
+        let frames = self.foresight.as_ref().map_or(1, |f| f.rollout.frames);
+        match self.variant {
+            Variant::Plain => None,
+            Variant::Oflow => Some(ObjectBranchConfig {
+                latent_dim,
+                frames,
+                levels: self.factorizer.levels.len(),
+            }),
+            Variant::NoForesight => Some(ObjectBranchConfig {
+                latent_dim,
+                frames: 1,
+                levels: self.factorizer.levels.len(),
+            }),
+            Variant::NoOa => Some(ObjectBranchConfig {
+                latent_dim,
+                frames,
+                levels: 1,
+            }),
+        }
+    }
+
+    /// Check that the parts fit together; names the offending field.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let bad = |m: String| Err(PolicyError::Config(m));
+        self.head.validate()?;
+        if self.head.objects != self.object_branch() {
+            return bad(format!(
+                "head.objects is {:?} but variant '{}' needs {:?}",
+                self.head.objects,
+                self.variant.name(),
+                self.object_branch()
+            ));
+        }
+        if self.vl.width != self.head.backbone_embedding_dim {
+            return bad(format!(
+                "vl.width = {} must equal head.backbone_embedding_dim = {}",
+                self.vl.width, self.head.backbone_embedding_dim
+            ));
+        }
+        if self.state_dim == 0 || self.state_dim > self.head.max_state_dim {
+            return bad(format!(
+                "state_dim = {} must be in 1..={} (head.max_state_dim)",
+                self.state_dim, self.head.max_state_dim
+            ));
+        }
+        if self.action_dim == 0 || self.action_dim > self.head.action_dim {
+            return bad(format!(
+                "action_dim = {} must be in 1..={} (head.action_dim)",
+                self.action_dim, self.head.action_dim
+            ));
+        }
+        if self.embodiment >= self.head.max_num_embodiments {
+            return bad(format!(
+                "embodiment = {} must be below head.max_num_embodiments = {}",
+                self.embodiment, self.head.max_num_embodiments
+            ));
+        }
+        if self.patch_pool == 0
+            || !self.grid[0].is_multiple_of(self.patch_pool)
+            || !self.grid[1].is_multiple_of(self.patch_pool)
+        {
+            return bad(format!(
+                "patch_pool = {} must divide the patch grid {:?}",
+                self.patch_pool, self.grid
+            ));
+        }
+        match (&self.foresight, self.variant.uses_foresight()) {
+            (None, _) if self.variant != Variant::Plain => {
+                return bad(format!(
+                    "variant '{}' needs a foresight model",
+                    self.variant.name()
+                ));
+            }
+            (Some(f), _) if f.model.latent_dim != self.vl.encoder_dim => {
+                return bad(format!(
+                    "the foresight model's latent_dim = {} differs from vl.encoder_dim = {}",
+                    f.model.latent_dim, self.vl.encoder_dim
+                ));
+            }
+            (Some(f), _) if f.model.grid != self.grid => {
+                return bad(format!(
+                    "the foresight model's grid {:?} differs from the encoder grid {:?}",
+                    f.model.grid, self.grid
+                ));
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// Per-dimension min-max normalization to [−1, 1] (GR00T's default for LIBERO).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MinMax {
+    /// Per-dimension minimum.
+    pub min: Vec<f32>,
+    /// Per-dimension maximum.
+    pub max: Vec<f32>,
+}
+
+/// Ranges below this are treated as constant dimensions (mapped to 0).
+const MIN_RANGE: f32 = 1e-6;
+
+impl MinMax {
+    /// Statistics over rows of width `dim`.
+    pub fn from_rows(rows: &[f32], dim: usize) -> Self {
+        let mut min = vec![f32::INFINITY; dim];
+        let mut max = vec![f32::NEG_INFINITY; dim];
+        for row in rows.chunks_exact(dim) {
+            for (i, v) in row.iter().enumerate() {
+                min[i] = min[i].min(*v);
+                max[i] = max[i].max(*v);
+            }
+        }
+        for i in 0..dim {
+            if !min[i].is_finite() {
+                (min[i], max[i]) = (0.0, 0.0);
+            }
+        }
+        Self { min, max }
+    }
+
+    /// Values per row.
+    pub fn dim(&self) -> usize {
+        self.min.len()
+    }
+
+    /// Map one value of dimension `i` to [−1, 1].
+    pub fn normalize(&self, i: usize, v: f32) -> f32 {
+        let range = self.max[i] - self.min[i];
+        if range < MIN_RANGE {
+            0.0
+        } else {
+            2.0 * (v - self.min[i]) / range - 1.0
+        }
+    }
+
+    /// Append `values` normalized and zero-padded to `width` (GR00T pads states to 64 and
+    /// actions to 32).
+    pub fn push_padded(&self, values: &[f32], width: usize, out: &mut Vec<f32>) {
+        let start = out.len();
+        out.extend(
+            values
+                .iter()
+                .enumerate()
+                .map(|(i, v)| self.normalize(i, *v)),
+        );
+        out.resize(start + width, 0.0);
+    }
+
+    /// Map a normalized value back, clamping to [−1, 1] first (the data range).
+    pub fn denormalize(&self, i: usize, v: f32) -> f32 {
+        let range = self.max[i] - self.min[i];
+        (v.clamp(-1.0, 1.0) + 1.0) * 0.5 * range + self.min[i]
+    }
+}
+
+/// State and action statistics, applied and inverted inside the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalization {
+    /// `min_max` (the only kind so far).
+    pub kind: String,
+    /// State statistics.
+    pub state: MinMax,
+    /// Action statistics.
+    pub action: MinMax,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn min_max_round_trips_and_constant_dimensions_map_to_zero() {
+        let stats = MinMax::from_rows(&[0.0, 5.0, 2.0, 5.0, 4.0, 5.0], 2);
+        assert_eq!(
+            (stats.min.clone(), stats.max.clone()),
+            (vec![0.0, 5.0], vec![4.0, 5.0])
+        );
+        assert_eq!(stats.normalize(0, 0.0), -1.0);
+        assert_eq!(stats.normalize(0, 4.0), 1.0);
+        assert_eq!(stats.normalize(1, 5.0), 0.0);
+        assert!((stats.denormalize(0, stats.normalize(0, 1.3)) - 1.3).abs() < 1e-6);
+        assert_eq!(stats.denormalize(1, 0.7), 5.0);
+        // Outside the data range: clamped.
+        assert_eq!(stats.denormalize(0, 3.0), 4.0);
+    }
+
+    #[test]
+    fn variants_parse_by_name() {
+        for v in Variant::ALL {
+            assert_eq!(v.name().parse::<Variant>().unwrap(), v);
+        }
+        let err = "full".parse::<Variant>().unwrap_err().to_string();
+        assert!(err.contains("'full'") && err.contains("no-oa"), "{err}");
+    }
+}

@@ -1,0 +1,1001 @@
+//! Stage II: train the action expert with the VL stand-in and the foresight model frozen.
+//!
+//! Samples are (frame, 16-step action chunk) pairs of every frame of every episode; chunks
+//! that run past the episode end repeat the last action and are masked. States and actions
+//! are min-max normalized to [−1, 1] with the training data's statistics (stored in the
+//! policy), padded to the head's widths, and the loss is the masked velocity MSE at
+//! GR00T's Beta(1.5, 1) times. The frozen stages (rollout, factorization) go through the
+//! policy's own [`Conditioner`], so training sees what inference computes; with
+//! `precompute = true` they run once per training frame before the first step.
+//!
+//! Run folder:
+//!
+//! ```text
+//! DIR/policy.safetensors   the policy (kind `policy`): action expert, foresight, spec,
+//!                          normalization, encoder identity, foresight sha256
+//! DIR/optimizer.bin        AdamW state, for --resume
+//! DIR/trainer_state.json   step and the SHA-256 of the two files above
+//! DIR/metrics.jsonl        one line per optimizer step
+//! ```
+//!
+//! Every random draw derives from `(seed, step)`, so a resumed run reproduces the
+//! uninterrupted loss curve (with `precompute`, the tokens are recomputed identically).
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use oflow_action_expert::{ActionHead, ActionHeadConfig, ObjectTokens};
+use oflow_core::artifact::{sha256_bytes, sha256_file, write_atomic};
+use oflow_data::{ACTION_KEY, LeRobotDataset, STATE_KEY, action_chunk};
+use oflow_encoder::EncoderSpec;
+use oflow_factorization::FactorizerConfig;
+use oflow_foresight::{RolloutConfig, checkpoint as foresight_checkpoint};
+use oflow_latents::LatentCache;
+use oflow_nn::TimeSampler;
+use oflow_nn::noise::{Stream, gaussian, rng_for};
+use oflow_nn::params::stable_param_ids;
+use oflow_policy::checkpoint::{self, PolicyWeights};
+use oflow_policy::{
+    Conditioner, ForesightObjects, ForesightSpec, MinMax, Normalization, PolicySpec, Variant,
+};
+use oflow_vl::StandInConfig;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+use crate::schedule::{Decay, LrSchedule};
+use crate::stage1::{TrainerState, average_and_clip, io, truncate_metrics};
+
+/// The policy file inside a run folder.
+pub const POLICY_FILE: &str = "policy.safetensors";
+/// Optimizer state file.
+pub const OPTIMIZER_FILE: &str = "optimizer.bin";
+/// Resume bookkeeping.
+pub const STATE_FILE: &str = "trainer_state.json";
+/// Per-step metrics.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+/// Latent caches up to this size (as f32) are read into memory once.
+const IN_MEMORY_BYTES: usize = 2 << 30;
+
+/// Frames per batch of the frozen stages when precomputing.
+const PRECOMPUTE_BATCH: usize = 64;
+
+/// What the policy is made of (`[policy]`); the trainer fills in what the data and the
+/// foresight checkpoint fix (object branch, widths, grid, encoder, dimensions).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyTemplate {
+    /// Which object tokens (default `oflow`).
+    #[serde(default)]
+    pub variant: Variant,
+    /// `no-oa`: pool predicted patches over `patch_pool²` (default 1: every patch).
+    #[serde(default = "d_one")]
+    pub patch_pool: usize,
+    /// The action expert (GR00T-N1.5's sizes unless given; `objects` is set by the variant).
+    #[serde(default)]
+    pub head: ActionHeadConfig,
+    /// Prototype levels (default K = 1, 2, 4, 8).
+    #[serde(default)]
+    pub factorizer: FactorizerConfig,
+    /// The VL stand-in (`width` and `encoder_dim` are set from the head and the latents).
+    #[serde(default)]
+    pub vl: StandInConfig,
+    /// Embodiment slot (default 0).
+    #[serde(default)]
+    pub embodiment: usize,
+}
+
+/// Optimization settings of stage II (`[train]`); defaults are GR00T's fine-tuning recipe.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyTrainSettings {
+    /// Optimizer steps (paper: 60k).
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (1e-4).
+    #[serde(default = "d_lr")]
+    pub lr: f64,
+    /// AdamW weight decay (1e-5).
+    #[serde(default = "d_wd")]
+    pub weight_decay: f32,
+    /// AdamW betas (0.95, 0.999).
+    #[serde(default = "d_betas")]
+    pub betas: [f32; 2],
+    /// AdamW epsilon (1e-8).
+    #[serde(default = "d_eps")]
+    pub eps: f32,
+    /// Warmup as a fraction of `steps` (0.05).
+    #[serde(default = "d_warmup")]
+    pub warmup_ratio: f64,
+    /// Decay after warmup (cosine).
+    #[serde(default)]
+    pub decay: Decay,
+    /// Final LR as a fraction of the peak (0).
+    #[serde(default)]
+    pub min_lr_ratio: f64,
+    /// Global gradient-norm clip (1.0); absent disables clipping.
+    #[serde(default = "d_clip")]
+    pub grad_clip: Option<f64>,
+    /// Seed of initialization and every random draw.
+    #[serde(default)]
+    pub seed: u64,
+    /// Write a checkpoint every N steps (and at the end).
+    #[serde(default = "d_checkpoint_every")]
+    pub checkpoint_every: u64,
+    /// Run the foresight rollout and factorization once per training frame before training
+    /// instead of once per sample per step (default true). The rollout noise is then fixed
+    /// per frame.
+    #[serde(default = "d_true")]
+    pub precompute: bool,
+}
+
+fn d_one() -> usize {
+    1
+}
+fn d_lr() -> f64 {
+    1e-4
+}
+fn d_wd() -> f32 {
+    1e-5
+}
+fn d_betas() -> [f32; 2] {
+    [0.95, 0.999]
+}
+fn d_eps() -> f32 {
+    1e-8
+}
+fn d_warmup() -> f64 {
+    0.05
+}
+fn d_clip() -> Option<f64> {
+    Some(1.0)
+}
+fn d_checkpoint_every() -> u64 {
+    1000
+}
+fn d_true() -> bool {
+    true
+}
+
+/// The stage-II part of a config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyTrainConfig {
+    /// What to build.
+    pub policy: PolicyTemplate,
+    /// How to train it.
+    pub train: PolicyTrainSettings,
+}
+
+/// A stage-I checkpoint opened and checked for stage II.
+pub struct FrozenForesight {
+    /// The file.
+    pub path: PathBuf,
+    /// Its SHA-256.
+    pub sha256: String,
+    /// The model with its statistics and the factorizer.
+    pub objects: ForesightObjects,
+    /// What the policy records of it.
+    pub spec: ForesightSpec,
+}
+
+/// The frozen inputs of stage II: the encoder the latents came from and, for every variant
+/// but `plain`, the foresight model.
+pub struct Frozen {
+    /// The encoder.
+    pub encoder: EncoderSpec,
+    /// Its identity digest (equal to the latent cache's).
+    pub encoder_digest: String,
+    /// The foresight model (required unless the variant is `plain`).
+    pub foresight: Option<FrozenForesight>,
+}
+
+impl Frozen {
+    /// Only an encoder: enough for a `plain` policy, which attends to no object tokens. The
+    /// encoder must be the one that made `cache`.
+    pub fn encoder_only(
+        encoder: EncoderSpec,
+        cache: &LatentCache,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
+        let built = oflow_encoder::ImageEncoder::from_spec(&encoder, device)
+            .map_err(|e| TrainError::Config(format!("building the encoder: {e}")))?;
+        cache.check_encoder(built.identity())?;
+        Ok(Self {
+            encoder,
+            encoder_digest: built.identity().digest(),
+            foresight: None,
+        })
+    }
+
+    fn foresight_sha256(&self) -> Option<&str> {
+        self.foresight.as_ref().map(|f| f.sha256.as_str())
+    }
+}
+
+/// Open a foresight checkpoint and check it against the latent cache stage II trains on:
+/// kind and version (by the checkpoint reader), a usable `model`, `rollout` and `encoder` in
+/// its config, its normalization, and the same encoder identity and latent shape as the cache.
+pub fn load_foresight(
+    path: &Path,
+    factorizer: FactorizerConfig,
+    cache: &LatentCache,
+    device: &Device,
+) -> Result<Frozen, TrainError> {
+    let bad = |m: String| TrainError::Config(format!("{}: {m}", path.display()));
+    let metadata = foresight_checkpoint::read_metadata(path)?;
+    let digest = metadata
+        .get("oflow.encoder_digest")
+        .cloned()
+        .ok_or_else(|| bad("no oflow.encoder_digest: not a stage-I checkpoint of oflow".into()))?;
+    let m = cache.manifest();
+    if digest != m.encoder_digest {
+        return Err(bad(format!(
+            "was trained on latents of encoder {digest}, but the latent cache {} was made by encoder {} ({}): stage II must use the stage-I encoder",
+            cache.root().display(),
+            m.encoder_digest,
+            m.encoder.label
+        )));
+    }
+    let config: serde_json::Value = serde_json::from_str(
+        metadata
+            .get(foresight_checkpoint::KEY_CONFIG)
+            .ok_or_else(|| bad("no oflow.config".into()))?,
+    )
+    .map_err(|e| bad(format!("oflow.config: {e}")))?;
+    let encoder: EncoderSpec = serde_json::from_value(config["encoder"].clone())
+        .map_err(|e| bad(format!("oflow.config has no usable 'encoder': {e}")))?;
+    let rollout: RolloutConfig = serde_json::from_value(config["rollout"].clone())
+        .map_err(|e| bad(format!("oflow.config has no usable 'rollout': {e}")))?;
+    let objects = ForesightObjects::load(path, factorizer, device)?;
+    let model = objects.model().config().clone();
+    if model.latent_dim != m.dim || model.grid != m.grid {
+        return Err(bad(format!(
+            "models {}x{} latents of width {}, the cache holds {}x{} of width {}",
+            model.grid[0], model.grid[1], model.latent_dim, m.grid[0], m.grid[1], m.dim
+        )));
+    }
+    let (mean, std) = objects.statistics();
+    let spec = ForesightSpec {
+        model,
+        rollout,
+        mean: mean.to_vec(),
+        std: std.to_vec(),
+    };
+    Ok(Frozen {
+        encoder,
+        encoder_digest: digest,
+        foresight: Some(FrozenForesight {
+            path: path.to_path_buf(),
+            sha256: sha256_file(path)?,
+            objects,
+            spec,
+        }),
+    })
+}
+
+struct Sample {
+    episode: usize,
+    frame: usize,
+    instruction: usize,
+    state: Vec<f32>,
+    actions: Vec<f32>,
+    mask: Vec<bool>,
+}
+
+/// Stage II's data: every (frame, action chunk) pair of a dataset, with the latents of its
+/// frames in a cache made from that dataset.
+pub struct PolicyData {
+    cache: LatentCache,
+    /// Every frame's latents when they fit in [`IN_MEMORY_BYTES`] (else read per batch).
+    resident: Option<Vec<f32>>,
+    samples: Vec<Sample>,
+    instructions: Vec<String>,
+    state_dim: usize,
+    action_dim: usize,
+    normalization: Normalization,
+}
+
+impl PolicyData {
+    /// Read states, actions and instructions of every episode of `dataset`, and check that
+    /// `cache` was made from it.
+    pub fn new(
+        dataset: &LeRobotDataset,
+        cache: LatentCache,
+        horizon: usize,
+    ) -> Result<Self, TrainError> {
+        let identity = oflow_data::DatasetIdentity::of(dataset).map_err(data_err)?;
+        cache.check_dataset(&identity)?;
+        let mut samples = Vec::new();
+        let mut instructions: Vec<String> = Vec::new();
+        let (mut state_rows, mut action_rows) = (Vec::new(), Vec::new());
+        let (mut state_dim, mut action_dim) = (0, 0);
+        for (pos, meta) in dataset.episodes().iter().enumerate() {
+            let episode = dataset.read_episode_vectors(pos).map_err(data_err)?;
+            let states = episode.vector(STATE_KEY).map_err(data_err)?;
+            let actions = episode.vector(ACTION_KEY).map_err(data_err)?;
+            let cached = cache.episode(meta.index)?;
+            if cached.len() != episode.length {
+                return Err(TrainError::Data(format!(
+                    "episode {} has {} frames in the dataset but {} in the latent cache {}",
+                    meta.index,
+                    episode.length,
+                    cached.len(),
+                    cache.root().display()
+                )));
+            }
+            (state_dim, action_dim) = (states.dim, actions.dim);
+            state_rows.extend_from_slice(&states.data);
+            action_rows.extend_from_slice(&actions.data);
+            for frame in 0..episode.length {
+                let task = episode.task_index.get(frame).copied().unwrap_or(0).max(0) as usize;
+                let text = dataset
+                    .tasks()
+                    .get(task)
+                    .cloned()
+                    .or_else(|| meta.tasks.first().cloned())
+                    .unwrap_or_default();
+                let instruction = match instructions.iter().position(|t| *t == text) {
+                    Some(i) => i,
+                    None => {
+                        instructions.push(text);
+                        instructions.len() - 1
+                    }
+                };
+                let chunk = action_chunk(actions, frame, horizon);
+                samples.push(Sample {
+                    episode: meta.index,
+                    frame,
+                    instruction,
+                    state: states.row(frame).to_vec(),
+                    actions: chunk.actions,
+                    mask: chunk.mask,
+                });
+            }
+        }
+        if samples.is_empty() {
+            return Err(TrainError::Data(format!(
+                "{} holds no frames to train on",
+                dataset.root().display()
+            )));
+        }
+        let normalization = Normalization {
+            kind: "min_max".into(),
+            state: MinMax::from_rows(&state_rows, state_dim),
+            action: MinMax::from_rows(&action_rows, action_dim),
+        };
+        let m = cache.manifest();
+        let frame_len = m.grid[0] * m.grid[1] * m.dim;
+        let resident = if samples.len() * frame_len * 4 <= IN_MEMORY_BYTES {
+            let mut all = Vec::with_capacity(samples.len() * frame_len);
+            for meta in dataset.episodes() {
+                let mut episode = cache.episode(meta.index)?;
+                let frames: Vec<usize> = (0..episode.len()).collect();
+                all.extend(episode.frames(&frames)?);
+            }
+            Some(all)
+        } else {
+            None
+        };
+        Ok(Self {
+            cache,
+            resident,
+            samples,
+            instructions,
+            state_dim,
+            action_dim,
+            normalization,
+        })
+    }
+
+    /// Training samples (frames).
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// The latent cache.
+    pub fn cache(&self) -> &LatentCache {
+        &self.cache
+    }
+
+    /// Min-max statistics of the dataset's states and actions.
+    pub fn normalization(&self) -> &Normalization {
+        &self.normalization
+    }
+
+    /// Raw latents of samples `[B, L, C]`.
+    fn latents(&self, picks: &[usize], device: &Device) -> Result<Tensor<3>, TrainError> {
+        let m = self.cache.manifest();
+        let l = m.grid[0] * m.grid[1];
+        let frame_len = l * m.dim;
+        let mut data = Vec::with_capacity(picks.len() * frame_len);
+        for &i in picks {
+            match &self.resident {
+                // Samples are stored in dataset order, frame by frame, like `resident`.
+                Some(all) => data.extend_from_slice(&all[i * frame_len..(i + 1) * frame_len]),
+                None => {
+                    let s = &self.samples[i];
+                    data.extend(self.cache.episode(s.episode)?.frame(s.frame)?);
+                }
+            }
+        }
+        Ok(Tensor::from_data(
+            TensorData::new(data, [picks.len(), l, m.dim]),
+            device,
+        ))
+    }
+}
+
+fn data_err(e: oflow_data::DataError) -> TrainError {
+    TrainError::Data(e.to_string())
+}
+
+/// The policy spec for a template, a frozen foresight model and the data.
+pub fn resolve_spec(
+    template: &PolicyTemplate,
+    frozen: &Frozen,
+    data: &PolicyData,
+) -> Result<PolicySpec, TrainError> {
+    let foresight = match (&frozen.foresight, template.variant) {
+        (_, Variant::Plain) => None,
+        (Some(f), _) => Some(f.spec.clone()),
+        (None, v) => {
+            return Err(TrainError::Config(format!(
+                "variant '{}' attends to object tokens and needs the foresight checkpoint (--foresight)",
+                v.name()
+            )));
+        }
+    };
+    let m = data.cache.manifest();
+    let mut vl = template.vl.clone();
+    vl.width = template.head.backbone_embedding_dim;
+    vl.encoder_dim = m.dim;
+    let mut spec = PolicySpec {
+        variant: template.variant,
+        head: template.head.clone(),
+        factorizer: template.factorizer.clone(),
+        patch_pool: template.patch_pool,
+        vl,
+        encoder: frozen.encoder.clone(),
+        grid: m.grid,
+        foresight,
+        state_dim: data.state_dim,
+        action_dim: data.action_dim,
+        embodiment: template.embodiment,
+    };
+    spec.head.objects = spec.object_branch();
+    spec.validate()?;
+    Ok(spec)
+}
+
+/// How to run.
+#[derive(Debug, Clone, Default)]
+pub struct PolicyRunOptions {
+    /// Continue from the run folder's checkpoint and optimizer state.
+    pub resume: bool,
+    /// Start the action expert from this policy file (a `plain` or any other policy with the
+    /// same head sizes) instead of its seeded initialization.
+    pub init: Option<PathBuf>,
+    /// Stop after this many completed steps (simulates an interruption; tests use it).
+    pub stop_after: Option<u64>,
+}
+
+/// One optimizer step, as logged to `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyStepReport {
+    /// Steps completed (1-based).
+    pub step: u64,
+    /// Training loss (before the update).
+    pub loss: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Samples per second over the step (frozen stages included when not precomputed).
+    pub samples_per_s: f64,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Debug, Clone)]
+pub struct PolicyTrainSummary {
+    /// Steps completed in total.
+    pub steps: u64,
+    /// Last step's loss.
+    pub final_loss: f64,
+    /// The policy file.
+    pub checkpoint: PathBuf,
+    /// Seconds spent precomputing object tokens (0 without `precompute`).
+    pub precompute_s: f64,
+    /// Seconds spent in optimizer steps (this invocation).
+    pub train_s: f64,
+    /// Steps this invocation ran.
+    pub steps_run: u64,
+}
+
+/// Object tokens of every training frame, computed once.
+struct Precomputed {
+    tokens: Vec<f32>,
+    per_sample: usize,
+    count: usize,
+    frames: Vec<usize>,
+    levels: Vec<usize>,
+}
+
+fn to_vec(t: Tensor<3>) -> Vec<f32> {
+    t.into_data()
+        .try_to_vec()
+        .expect("float tensors read back as f32")
+}
+
+fn optimizer(t: &PolicyTrainSettings) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_beta_1(t.betas[0])
+        .with_beta_2(t.betas[1])
+        .with_epsilon(t.eps)
+        .with_weight_decay(t.weight_decay)
+        .init()
+}
+
+struct Run<'a> {
+    dir: &'a Path,
+    spec: &'a PolicySpec,
+    metadata: BTreeMap<String, String>,
+    foresight: Option<oflow_foresight::Foresight>,
+}
+
+impl Run<'_> {
+    fn save(
+        &self,
+        head: &ActionHead,
+        optim: &ModuleOptimizer,
+        step: u64,
+    ) -> Result<(), TrainError> {
+        let mut metadata = self.metadata.clone();
+        metadata.insert(checkpoint::KEY_STEP.into(), step.to_string());
+        let weights = PolicyWeights {
+            action_head: head.valid(),
+            foresight: self.foresight.clone(),
+        };
+        let bytes = checkpoint::to_bytes(&weights, self.spec, &metadata)?;
+        let state = optim
+            .into_bytes()
+            .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
+        write_atomic(&self.dir.join(POLICY_FILE), &bytes)?;
+        write_atomic(&self.dir.join(OPTIMIZER_FILE), &state)?;
+        let record = TrainerState {
+            step,
+            checkpoint_sha256: sha256_bytes(&bytes),
+            optimizer_sha256: sha256_bytes(&state),
+            train_weights_sha256: None,
+        };
+        write_atomic(
+            &self.dir.join(STATE_FILE),
+            serde_json::to_string_pretty(&record)
+                .expect("state serializes")
+                .as_bytes(),
+        )?;
+        Ok(())
+    }
+
+    fn restore(
+        &self,
+        settings: &PolicyTrainSettings,
+        device: &Device,
+    ) -> Result<(ActionHead, ModuleOptimizer, u64), TrainError> {
+        let state_path = self.dir.join(STATE_FILE);
+        let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
+            path: state_path.clone(),
+            message: format!("{e}: nothing to resume (start without --resume)"),
+        })?;
+        let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
+            path: state_path.clone(),
+            message: e.to_string(),
+        })?;
+        let ckpt = self.dir.join(POLICY_FILE);
+        let opt = self.dir.join(OPTIMIZER_FILE);
+        let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
+        let optim_bytes = std::fs::read(&opt).map_err(io(&opt))?;
+        if sha256_bytes(&weights) != state.checkpoint_sha256
+            || sha256_bytes(&optim_bytes) != state.optimizer_sha256
+        {
+            return Err(TrainError::Resume(format!(
+                "{} and {} do not belong to step {} recorded in {} (interrupted while saving?)",
+                ckpt.display(),
+                opt.display(),
+                state.step,
+                state_path.display()
+            )));
+        }
+        let (header, saved) = checkpoint::load(&ckpt, device)?;
+        let now: serde_json::Value =
+            serde_json::from_str(&self.metadata[checkpoint::KEY_CONFIG]).expect("config is JSON");
+        let before: serde_json::Value =
+            serde_json::from_str(&header.metadata[checkpoint::KEY_CONFIG])
+                .map_err(|e| TrainError::Resume(format!("{}: {e}", ckpt.display())))?;
+        for key in ["policy", "train"] {
+            if before.get(key) != now.get(key) {
+                return Err(TrainError::Resume(format!(
+                    "{}: the [{key}] section differs from the config given; resume with the run's own config ({})",
+                    ckpt.display(),
+                    self.dir.join("config.toml").display()
+                )));
+            }
+        }
+        for key in [
+            checkpoint::KEY_FORESIGHT_SHA256,
+            checkpoint::KEY_ENCODER_DIGEST,
+            "oflow.dataset_sha256",
+        ] {
+            if header.metadata.get(key) != self.metadata.get(key) {
+                return Err(TrainError::Resume(format!(
+                    "{}: {key} is {:?} but this run is given {:?}",
+                    ckpt.display(),
+                    header.metadata.get(key),
+                    self.metadata.get(key)
+                )));
+            }
+        }
+        let optim = optimizer(settings)
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(optim_bytes))
+            .map_err(|e| TrainError::Resume(format!("{}: {e:?}", opt.display())))?;
+        Ok((stable_param_ids(saved.action_head), optim, state.step))
+    }
+}
+
+/// Train (or resume) a policy, writing into `dir`.
+///
+/// `resolved_config` is the whole resolved config as JSON; it is stored as `oflow.config`
+/// with `policy` replaced by the resolved [`PolicySpec`] and `train` by the settings.
+#[allow(clippy::too_many_arguments)]
+pub fn train_policy(
+    config: &PolicyTrainConfig,
+    resolved_config: serde_json::Value,
+    data: &PolicyData,
+    frozen: &Frozen,
+    dir: &Path,
+    device: &Device,
+    options: &PolicyRunOptions,
+    mut observer: impl FnMut(&PolicyStepReport),
+) -> Result<PolicyTrainSummary, TrainError> {
+    let t = &config.train;
+    if t.steps == 0 || t.batch_size == 0 || t.checkpoint_every == 0 {
+        return Err(TrainError::Config(
+            "train.steps, batch_size and checkpoint_every must be positive".into(),
+        ));
+    }
+    if !(0.0..1.0).contains(&t.warmup_ratio) {
+        return Err(TrainError::Config(format!(
+            "train.warmup_ratio = {}: expected a fraction in [0, 1)",
+            t.warmup_ratio
+        )));
+    }
+    let spec = resolve_spec(&config.policy, frozen, data)?;
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut full = match resolved_config {
+        serde_json::Value::Object(map) => map,
+        _ => serde_json::Map::new(),
+    };
+    full.insert(
+        "policy".into(),
+        serde_json::to_value(&spec).expect("spec serializes"),
+    );
+    full.insert(
+        "train".into(),
+        serde_json::to_value(t).expect("settings serialize"),
+    );
+    let m = data.cache.manifest();
+    let mut metadata = BTreeMap::from([
+        (
+            checkpoint::KEY_CONFIG.to_string(),
+            serde_json::Value::Object(full).to_string(),
+        ),
+        (
+            checkpoint::KEY_NORMALIZATION.to_string(),
+            serde_json::to_string(&data.normalization).expect("stats serialize"),
+        ),
+        (
+            checkpoint::KEY_ENCODER.to_string(),
+            serde_json::to_string(&m.encoder).expect("identity serializes"),
+        ),
+        (
+            checkpoint::KEY_ENCODER_DIGEST.to_string(),
+            frozen.encoder_digest.clone(),
+        ),
+        ("oflow.dataset_sha256".to_string(), m.dataset.sha256.clone()),
+    ]);
+    if let Some(sha) = frozen.foresight_sha256() {
+        metadata.insert(
+            checkpoint::KEY_FORESIGHT_SHA256.to_string(),
+            sha.to_string(),
+        );
+    }
+    let objects = frozen
+        .foresight
+        .as_ref()
+        .filter(|_| spec.variant != Variant::Plain)
+        .map(|f| f.objects.clone());
+    let frozen_device = device.clone();
+    let foresight_model = objects.as_ref().map(|o| o.model().clone());
+    let conditioner = Conditioner::new(&spec, objects, &frozen_device)?;
+    let run = Run {
+        dir,
+        spec: &spec,
+        metadata,
+        foresight: foresight_model,
+    };
+    let train_device = device.clone().autodiff();
+    let metrics_path = dir.join(METRICS_FILE);
+    let (mut head, mut optim, start) = if options.resume {
+        let (head, optim, step) = run.restore(t, &train_device)?;
+        truncate_metrics(&metrics_path, step)?;
+        (head, optim, step)
+    } else {
+        if dir.join(STATE_FILE).exists() {
+            return Err(TrainError::Config(format!(
+                "{} already holds a run: pass --resume to continue it, or choose another run folder",
+                dir.display()
+            )));
+        }
+        let mut head = spec.head.init(t.seed, &train_device)?;
+        if let Some(init) = &options.init {
+            let header = checkpoint::init_head_from(init, &mut head)?;
+            check_init(init, &header, &spec, frozen)?;
+        }
+        let _ = std::fs::remove_file(&metrics_path);
+        (stable_param_ids(head), optimizer(t), 0)
+    };
+
+    let started = Instant::now();
+    let precomputed = if t.precompute && spec.variant != Variant::Plain {
+        Some(precompute(&conditioner, data, t.seed, &frozen_device)?)
+    } else {
+        None
+    };
+    let precompute_s = if precomputed.is_some() {
+        started.elapsed().as_secs_f64()
+    } else {
+        0.0
+    };
+
+    let warmup = (t.warmup_ratio * t.steps as f64).round() as u64;
+    let schedule = LrSchedule {
+        lr: t.lr,
+        warmup_steps: warmup,
+        decay: t.decay,
+        min_lr_ratio: t.min_lr_ratio,
+        total_steps: t.steps,
+    };
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io(&metrics_path))?;
+    let times = TimeSampler::gr00t();
+    let (h, a, s) = (
+        spec.head.action_horizon,
+        spec.head.action_dim,
+        spec.head.max_state_dim,
+    );
+    let mut last_loss = f64::NAN;
+    let mut completed = start;
+    let mut saved = options.resume.then_some(start);
+    let train_started = Instant::now();
+    for step in start..t.steps {
+        let step_started = Instant::now();
+        let lr = schedule.at(step);
+        let b = t.batch_size;
+        let mut pick_rng = rng_for(t.seed, step, Stream::Batch);
+        let picks: Vec<usize> = (0..b)
+            .map(|_| pick_rng.random_range(0..data.samples.len()))
+            .collect();
+        let latents = data.latents(&picks, &frozen_device)?;
+        let instructions: Vec<&str> = picks
+            .iter()
+            .map(|&i| data.instructions[data.samples[i].instruction].as_str())
+            .collect();
+        let vl = conditioner.vl(latents.clone(), &instructions)?;
+        let objects = match &precomputed {
+            Some(p) => Some(p.batch(&picks, &train_device)),
+            None => conditioner
+                .objects(latents, &mut rng_for(t.seed, step, Stream::Sampling))?
+                .0
+                .map(|o| ObjectTokens {
+                    tokens: move_to(o.tokens, &train_device),
+                    ..o
+                }),
+        };
+        let mut states = Vec::with_capacity(b * s);
+        let mut actions = Vec::with_capacity(b * h * a);
+        let mut mask = Vec::with_capacity(b * h * a);
+        for &i in &picks {
+            let sample = &data.samples[i];
+            data.normalization
+                .state
+                .push_padded(&sample.state, s, &mut states);
+            for (k, row) in sample.actions.chunks_exact(data.action_dim).enumerate() {
+                data.normalization.action.push_padded(row, a, &mut actions);
+                let real = if sample.mask[k] { 1.0 } else { 0.0 };
+                mask.extend((0..a).map(|j| if j < data.action_dim { real } else { 0.0 }));
+            }
+        }
+        let tensor = |v: Vec<f32>, shape: [usize; 3]| {
+            Tensor::<3>::from_data(TensorData::new(v, shape), &train_device)
+        };
+        let ids = Tensor::<1, Int>::from_data(
+            TensorData::new(vec![spec.embodiment as i64; b], [b]),
+            &train_device,
+        );
+        let cond = head.condition(
+            move_to(vl.tokens, &train_device),
+            Some(Tensor::from_data(vl.mask.into_data(), &train_device)),
+            tensor(states, [b, 1, s]),
+            ids,
+            objects,
+        )?;
+        let noise = tensor(
+            gaussian(&mut rng_for(t.seed, step, Stream::Noise), b * h * a),
+            [b, h, a],
+        );
+        let tau = times.sample(&mut rng_for(t.seed, step, Stream::Time), b);
+        let loss = head.loss(
+            tensor(actions, [b, h, a]),
+            tensor(mask, [b, h, a]),
+            noise,
+            &tau,
+            &cond,
+        )?;
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: step + 1,
+                loss: value,
+                checkpoint: saved.map(|step| (dir.join(POLICY_FILE), step)),
+            });
+        }
+        let mut grads = GradientsParams::from_grads(loss.backward(), &head);
+        let grad_norm = average_and_clip(&head, &mut grads, 1, t.grad_clip);
+        head = optim.step(lr, head, grads);
+        completed = step + 1;
+        last_loss = value;
+        let report = PolicyStepReport {
+            step: completed,
+            loss: value,
+            lr,
+            grad_norm,
+            samples_per_s: b as f64 / step_started.elapsed().as_secs_f64().max(1e-9),
+        };
+        writeln!(
+            metrics,
+            "{}",
+            serde_json::to_string(&report).expect("report serializes")
+        )
+        .map_err(io(&metrics_path))?;
+        observer(&report);
+        let stop = options.stop_after.is_some_and(|s| completed >= s);
+        if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
+            run.save(&head, &optim, completed)?;
+            saved = Some(completed);
+        }
+        if stop {
+            break;
+        }
+    }
+    metrics.flush().map_err(io(&metrics_path))?;
+    Ok(PolicyTrainSummary {
+        steps: completed,
+        final_loss: last_loss,
+        checkpoint: dir.join(POLICY_FILE),
+        precompute_s,
+        train_s: train_started.elapsed().as_secs_f64(),
+        steps_run: completed - start,
+    })
+}
+
+/// `--init` must come from a policy for the same robot and encoder; one that attended to
+/// object tokens must also have been trained with the same foresight checkpoint.
+fn check_init(
+    path: &Path,
+    header: &checkpoint::PolicyHeader,
+    spec: &PolicySpec,
+    frozen: &Frozen,
+) -> Result<(), TrainError> {
+    let init = &header.spec;
+    if init.state_dim != spec.state_dim || init.action_dim != spec.action_dim {
+        return Err(TrainError::Config(format!(
+            "--init {}: its policy has state_dim {} and action_dim {}, the data has {} and {}",
+            path.display(),
+            init.state_dim,
+            init.action_dim,
+            spec.state_dim,
+            spec.action_dim
+        )));
+    }
+    // A plain head never saw object tokens, so which foresight model was at hand is moot.
+    if init.variant != Variant::Plain {
+        let theirs = header.metadata.get(checkpoint::KEY_FORESIGHT_SHA256);
+        if theirs.map(String::as_str) != frozen.foresight_sha256() {
+            return Err(TrainError::Config(format!(
+                "--init {}: it was trained with the foresight checkpoint of sha256 {}, but this run is given {}",
+                path.display(),
+                theirs.map_or("(none)", String::as_str),
+                frozen
+                    .foresight
+                    .as_ref()
+                    .map_or("none".to_string(), |f| format!(
+                        "{} (sha256 {})",
+                        f.path.display(),
+                        f.sha256
+                    ))
+            )));
+        }
+    }
+    if header.metadata.get(checkpoint::KEY_ENCODER_DIGEST) != Some(&frozen.encoder_digest) {
+        return Err(TrainError::Config(format!(
+            "--init {}: it was trained on latents of encoder {:?}, this run uses {}",
+            path.display(),
+            header.metadata.get(checkpoint::KEY_ENCODER_DIGEST),
+            frozen.encoder_digest
+        )));
+    }
+    Ok(())
+}
+
+fn move_to(t: Tensor<3>, device: &Device) -> Tensor<3> {
+    Tensor::from_data(t.into_data(), device)
+}
+
+fn precompute(
+    conditioner: &Conditioner,
+    data: &PolicyData,
+    seed: u64,
+    device: &Device,
+) -> Result<Precomputed, TrainError> {
+    let n = data.samples.len();
+    let mut tokens = Vec::new();
+    let mut layout = None;
+    let all: Vec<usize> = (0..n).collect();
+    for (chunk, picks) in all.chunks(PRECOMPUTE_BATCH).enumerate() {
+        let latents = data.latents(picks, device)?;
+        let (objects, _) =
+            conditioner.objects(latents, &mut rng_for(seed, chunk as u64, Stream::Sampling))?;
+        let objects = objects.expect("a variant with object tokens");
+        let [_, per, c] = objects.tokens.dims();
+        layout.get_or_insert((per * c, objects.frames.clone(), objects.levels.clone(), per));
+        tokens.extend(to_vec(objects.tokens));
+    }
+    let (per_sample, frames, levels, count) = layout.expect("at least one sample");
+    Ok(Precomputed {
+        tokens,
+        per_sample,
+        count,
+        frames,
+        levels,
+    })
+}
+
+impl Precomputed {
+    fn batch(&self, picks: &[usize], device: &Device) -> ObjectTokens {
+        let mut data = Vec::with_capacity(picks.len() * self.per_sample);
+        for &i in picks {
+            data.extend_from_slice(&self.tokens[i * self.per_sample..(i + 1) * self.per_sample]);
+        }
+        let c = self.per_sample / self.count;
+        ObjectTokens {
+            tokens: Tensor::from_data(TensorData::new(data, [picks.len(), self.count, c]), device),
+            frames: self.frames.clone(),
+            levels: self.levels.clone(),
+        }
+    }
+}

@@ -1,0 +1,590 @@
+//! Stage II end to end on a tiny dataset: an interrupted and resumed run reproduces the
+//! uninterrupted one, a head started from a `plain` policy computes exactly what that policy
+//! computed, and policies refuse mismatched checkpoints, bad observations and non-finite
+//! actions with errors that name the offending part.
+
+use std::path::Path;
+
+use burn::module::Param;
+use burn::tensor::{Device, Distribution, Int, Tensor};
+use oflow_action_expert::ActionHeadConfig;
+use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord, LeRobotDataset};
+use oflow_encoder::{EncoderSpec, ImageEncoder, PixelPatchConfig, RgbRef};
+use oflow_factorization::FactorizerConfig;
+use oflow_foresight::{ForesightConfig, RolloutConfig};
+use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
+use oflow_policy::checkpoint;
+use oflow_policy::{LoadOptions, Policy, PolicyError, PolicyInput, Variant};
+use oflow_trainer::stage1::{ForesightTrainConfig, RunOptions, TrainSettings};
+use oflow_trainer::stage2::{
+    POLICY_FILE, PolicyData, PolicyRunOptions, PolicyStepReport, PolicyTemplate, PolicyTrainConfig,
+    PolicyTrainSettings, load_foresight, train_policy,
+};
+use oflow_trainer::train_foresight;
+use oflow_vl::StandInConfig;
+
+const SIDE: usize = 28;
+
+fn encoder_spec() -> EncoderSpec {
+    EncoderSpec::PixelPatch(PixelPatchConfig {
+        patch: 14,
+        dim: 4,
+        seed: 0,
+        position_dim: 4,
+        position_scale: 1.0,
+    })
+}
+
+fn frame(f: usize, e: usize) -> Vec<u8> {
+    let mut rgb = vec![20u8; SIDE * SIDE * 3];
+    let x0 = (f + 3 * e) % 20;
+    for y in 8..16 {
+        for x in x0..x0 + 8 {
+            rgb[(y * SIDE + x) * 3] = 240;
+        }
+    }
+    rgb
+}
+
+/// A dataset of a square moving right (2 state values, 2 action values), its latent cache,
+/// and a foresight checkpoint trained for a few steps on it.
+fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::path::PathBuf) {
+    let spec = DatasetSpec {
+        fps: 10,
+        robot_type: "test".into(),
+        cameras: vec![CameraSpec {
+            name: "top".into(),
+            height: SIDE as u32,
+            width: SIDE as u32,
+        }],
+        state_names: vec!["x".into(), "v".into()],
+        action_names: vec!["dx".into(), "grip".into()],
+    };
+    let data = dir.join("data");
+    if !data.exists() {
+        let mut writer = DatasetWriter::create(&data, spec, false).unwrap();
+        for e in 0..3 {
+            let frames: Vec<FrameRecord> = (0..12)
+                .map(|f| FrameRecord {
+                    images: vec![frame(f, e)],
+                    state: vec![f as f32, 1.0],
+                    action: vec![0.5 + 0.1 * e as f32, (f % 2) as f32],
+                })
+                .collect();
+            writer
+                .add_episode(
+                    if e == 0 {
+                        "push the red square"
+                    } else {
+                        "push"
+                    },
+                    &frames,
+                )
+                .unwrap();
+        }
+        writer.finish().unwrap();
+    }
+    let device = Device::flex();
+    let encoder = ImageEncoder::from_spec(&encoder_spec(), &device).unwrap();
+    let out = dir.join("latents");
+    let dataset = LeRobotDataset::open(&data).unwrap();
+    if !out.exists() {
+        let options = EncodeOptions {
+            dtype: LatentDtype::F32,
+            ..Default::default()
+        };
+        encode_dataset(&dataset, &encoder, &device, &out, &options, |_| {}).unwrap();
+    }
+    let cache = LatentCache::open(&out).unwrap();
+    let stage1 = ForesightTrainConfig {
+        model: ForesightConfig {
+            latent_dim: 8,
+            grid: [2, 2],
+            hidden: 32,
+            layers: 1,
+            heads: 2,
+            mlp_ratio: 2.0,
+            rope_axes: [4, 6, 6],
+            rope_theta: 100.0,
+            freq_dim: 32,
+            eps: 1e-6,
+        },
+        objective: Default::default(),
+        rollout: RolloutConfig {
+            frames: 2,
+            steps: 2,
+            kv_cache: true,
+        },
+        train: TrainSettings {
+            steps: 3,
+            batch_size: 2,
+            tube_frames: 3,
+            stride: 2,
+            lr: 1e-3,
+            weight_decay: 0.0,
+            betas: [0.9, 0.999],
+            eps: 1e-8,
+            warmup_steps: 1,
+            decay: Default::default(),
+            min_lr_ratio: 0.1,
+            grad_clip: Some(1.0),
+            accumulation: 1,
+            seed: foresight_seed,
+            checkpoint_every: 3,
+            ema_decay: None,
+        },
+    };
+    let run = dir.join(format!("foresight-{foresight_seed}"));
+    if !run.join("foresight.safetensors").exists() {
+        train_foresight(
+            &stage1,
+            serde_json::json!({ "encoder": encoder_spec() }),
+            &cache,
+            &run,
+            &device,
+            &RunOptions::default(),
+            |_| {},
+        )
+        .unwrap();
+    }
+    (dataset, cache, run.join("foresight.safetensors"))
+}
+
+fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
+    PolicyTrainConfig {
+        policy: PolicyTemplate {
+            variant,
+            patch_pool: 1,
+            head: ActionHeadConfig {
+                action_dim: 4,
+                action_horizon: 4,
+                max_state_dim: 3,
+                hidden_size: 16,
+                input_embedding_dim: 16,
+                backbone_embedding_dim: 12,
+                max_num_embodiments: 1,
+                num_target_vision_tokens: 2,
+                max_seq_len: 8,
+                dit_layers: 2,
+                dit_heads: 2,
+                dit_head_dim: 8,
+                vl_layers: 1,
+                vl_heads: 2,
+                vl_head_dim: 6,
+                ..ActionHeadConfig::gr00t_n15()
+            },
+            factorizer: FactorizerConfig {
+                levels: vec![1, 2],
+                iters: 3,
+                ..Default::default()
+            },
+            vl: StandInConfig {
+                pool: 1,
+                max_words: 4,
+                buckets: 32,
+                ..Default::default()
+            },
+            embodiment: 0,
+        },
+        train: PolicyTrainSettings {
+            steps,
+            batch_size: 4,
+            lr: 1e-3,
+            weight_decay: 1e-5,
+            betas: [0.95, 0.999],
+            eps: 1e-8,
+            warmup_ratio: 0.05,
+            decay: Default::default(),
+            min_lr_ratio: 0.0,
+            grad_clip: Some(1.0),
+            seed: 5,
+            checkpoint_every: 3,
+            precompute: true,
+        },
+    }
+}
+
+fn train(
+    dir: &Path,
+    foresight_seed: u64,
+    config: &PolicyTrainConfig,
+    run: &str,
+    options: PolicyRunOptions,
+) -> Result<Vec<PolicyStepReport>, oflow_trainer::TrainError> {
+    let (dataset, cache, foresight) = setup(dir, foresight_seed);
+    let device = Device::flex();
+    let data = PolicyData::new(&dataset, cache, config.policy.head.action_horizon)?;
+    let frozen = load_foresight(
+        &foresight,
+        config.policy.factorizer.clone(),
+        data.cache(),
+        &device,
+    )?;
+    let mut reports = Vec::new();
+    train_policy(
+        config,
+        serde_json::json!({}),
+        &data,
+        &frozen,
+        &dir.join(run),
+        &device,
+        &options,
+        |r| reports.push(r.clone()),
+    )?;
+    Ok(reports)
+}
+
+fn losses(dir: &Path, run: &str) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(dir.join(run).join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let r: PolicyStepReport = serde_json::from_str(l).unwrap();
+            (r.step, r.loss)
+        })
+        .collect()
+}
+
+#[test]
+fn resumed_run_reproduces_the_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    for precompute in [true, false] {
+        let mut c = config(Variant::Oflow, 6);
+        c.train.precompute = precompute;
+        let (whole, part) = (format!("whole-{precompute}"), format!("part-{precompute}"));
+        train(tmp.path(), 0, &c, &whole, PolicyRunOptions::default()).unwrap();
+        train(
+            tmp.path(),
+            0,
+            &c,
+            &part,
+            PolicyRunOptions {
+                stop_after: Some(3),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(losses(tmp.path(), &part).len(), 3);
+        train(
+            tmp.path(),
+            0,
+            &c,
+            &part,
+            PolicyRunOptions {
+                resume: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let (a, b) = (losses(tmp.path(), &whole), losses(tmp.path(), &part));
+        assert_eq!(a.len(), 6);
+        assert_eq!(a, b, "precompute = {precompute}");
+        assert!(a.iter().all(|(_, l)| l.is_finite()));
+        let read = |run: &str| std::fs::read(tmp.path().join(run).join(POLICY_FILE)).unwrap();
+        let (a, b) = (read(&whole), read(&part));
+        let (a, b) = (
+            safetensors::SafeTensors::deserialize(&a).unwrap(),
+            safetensors::SafeTensors::deserialize(&b).unwrap(),
+        );
+        let mut names = a.names();
+        names.sort();
+        let differing: Vec<&str> = names
+            .iter()
+            .filter(|n| a.tensor(n).unwrap().data() != b.tensor(n).unwrap().data())
+            .copied()
+            .collect();
+        assert!(
+            differing.is_empty(),
+            "tensors differ after resume: {differing:?}"
+        );
+        assert_eq!(a.len(), b.len());
+    }
+    // A second start in the same folder is refused; a resume with another config too.
+    let c = config(Variant::Oflow, 6);
+    let err = train(tmp.path(), 0, &c, "whole-true", PolicyRunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("already holds a run"), "{err}");
+    let mut other = c.clone();
+    other.train.lr = 5e-4;
+    let err = train(
+        tmp.path(),
+        0,
+        &other,
+        "whole-true",
+        PolicyRunOptions {
+            resume: true,
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("[train] section differs"), "{err}");
+}
+
+#[test]
+fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
+    let tmp = tempfile::tempdir().unwrap();
+    train(
+        tmp.path(),
+        0,
+        &config(Variant::Plain, 3),
+        "plain",
+        PolicyRunOptions::default(),
+    )
+    .unwrap();
+    let plain_file = tmp.path().join("plain").join(POLICY_FILE);
+    let device = Device::flex();
+    let (header, plain) = checkpoint::load(&plain_file, &device).unwrap();
+    assert!(
+        plain.foresight.is_none(),
+        "a plain policy embeds no foresight"
+    );
+    assert_eq!(header.spec.head.objects, None);
+
+    // The object branch added on top: zero values, so the same velocity to the last bit.
+    let mut spec_head = header.spec.head.clone();
+    spec_head.objects = Some(oflow_action_expert::ObjectBranchConfig {
+        latent_dim: 8,
+        frames: 2,
+        levels: 2,
+    });
+    let mut head = spec_head.init(9, &device).unwrap();
+    checkpoint::init_head_from(&plain_file, &mut head).unwrap();
+    let vl = Tensor::<3>::random([2, 5, 12], Distribution::Normal(0.0, 1.0), &device);
+    let state = Tensor::<3>::random([2, 1, 3], Distribution::Normal(0.0, 1.0), &device);
+    let ids = Tensor::<1, Int>::from_ints([0, 0], &device);
+    let objects = oflow_action_expert::ObjectTokens {
+        tokens: Tensor::random([2, 6, 8], Distribution::Normal(0.0, 1.0), &device),
+        frames: vec![0, 0, 0, 1, 1, 1],
+        levels: vec![0, 1, 1, 0, 1, 1],
+    };
+    let actions = Tensor::<3>::random([2, 4, 4], Distribution::Normal(0.0, 1.0), &device);
+    let before = plain
+        .action_head
+        .condition(vl.clone(), None, state.clone(), ids.clone(), None);
+    let after = head.condition(vl, None, state, ids, Some(objects));
+    let v0: Vec<f32> = plain
+        .action_head
+        .velocity(actions.clone(), &[100, 700], &before.unwrap())
+        .unwrap()
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    let v1: Vec<f32> = head
+        .velocity(actions, &[100, 700], &after.unwrap())
+        .unwrap()
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    assert_eq!(v0, v1);
+
+    // The trainer does the same through --init, for every variant.
+    for v in [Variant::Oflow, Variant::NoForesight, Variant::NoOa] {
+        let reports = train(
+            tmp.path(),
+            0,
+            &config(v, 3),
+            v.name(),
+            PolicyRunOptions {
+                init: Some(plain_file.clone()),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(reports.len(), 3, "{}", v.name());
+    }
+    // A policy trained with another foresight checkpoint is refused as an init.
+    let err = train(
+        tmp.path(),
+        1,
+        &config(Variant::Oflow, 3),
+        "other-foresight",
+        PolicyRunOptions {
+            init: Some(tmp.path().join("oflow").join(POLICY_FILE)),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--init") && err.contains("sha256") && err.contains("foresight-1"),
+        "{err}"
+    );
+}
+
+#[test]
+fn policies_refuse_mismatches_bad_observations_and_non_finite_actions() {
+    let tmp = tempfile::tempdir().unwrap();
+    train(
+        tmp.path(),
+        0,
+        &config(Variant::Oflow, 3),
+        "oflow",
+        PolicyRunOptions::default(),
+    )
+    .unwrap();
+    let file = tmp.path().join("oflow").join(POLICY_FILE);
+    let device = Device::flex();
+    let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
+    assert_eq!(
+        (policy.horizon(), policy.action_dim(), policy.state_dim()),
+        (4, 2, 2)
+    );
+    let image = frame(3, 0);
+    let good = PolicyInput {
+        image: RgbRef {
+            width: SIDE as u32,
+            height: SIDE as u32,
+            data: &image,
+        },
+        state: &[3.0, 1.0],
+        instruction: "push",
+    };
+    let out = policy.infer(&[good, good], 7).unwrap();
+    assert_eq!(out.actions.len(), 2);
+    assert_eq!(out.actions[0].len(), 4 * 2);
+    let again = policy.infer(&[good, good], 7).unwrap();
+    assert_eq!(
+        out.actions, again.actions,
+        "same inputs and seed, same chunks"
+    );
+    assert_eq!(policy.infer(&[good], 7).unwrap().actions[0].len(), 8);
+    // Actions come back in the data's range (min-max, clamped).
+    for a in out.actions[0].chunks(2) {
+        assert!(
+            (0.5..=0.7).contains(&a[0]) && (0.0..=1.0).contains(&a[1]),
+            "{a:?}"
+        );
+    }
+    assert!(out.latency.total_ms > 0.0 && out.latency.foresight_ms > 0.0);
+
+    let err = |r: Result<oflow_policy::Inference, PolicyError>| r.unwrap_err().to_string();
+    let short = PolicyInput {
+        state: &[1.0],
+        ..good
+    };
+    let e = err(policy.infer(&[good, short], 0));
+    assert!(
+        e.contains("'state'") && e.contains("observation 1") && e.contains("expects 2"),
+        "{e}"
+    );
+    let nan = PolicyInput {
+        state: &[f32::NAN, 1.0],
+        ..good
+    };
+    assert!(err(policy.infer(&[nan], 0)).contains("non-finite"));
+    let big = vec![0u8; 42 * 42 * 3];
+    let wrong = PolicyInput {
+        image: RgbRef {
+            width: 42,
+            height: 42,
+            data: &big,
+        },
+        ..good
+    };
+    let e = err(policy.infer(&[wrong], 0));
+    assert!(e.contains("'image'") && e.contains("2x2 grid"), "{e}");
+
+    // Trained with foresight-0: a different stage-I file is refused, naming both hashes.
+    let (_, _, other) = setup(tmp.path(), 1);
+    let e = Policy::load(
+        &file,
+        &LoadOptions {
+            expect_foresight: Some(other.clone()),
+            ..Default::default()
+        },
+        &device,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("was trained with the foresight checkpoint of sha256")
+            && e.contains("foresight-1"),
+        "{e}"
+    );
+    // Not a policy at all.
+    let e = Policy::load(&other, &LoadOptions::default(), &device)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("is 'foresight', expected 'policy'"), "{e}");
+    // A truncated file.
+    let bytes = std::fs::read(&file).unwrap();
+    let cut = tmp.path().join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Policy::load(&cut, &LoadOptions::default(), &device)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("cut.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
+
+    // Weights that produce NaN: an error, never NaN actions.
+    let (header, mut weights) = checkpoint::load(&file, &device).unwrap();
+    let bias = &mut weights.action_head.action_decoder.layer2.bias;
+    let dims = bias.val().dims();
+    *bias = Param::from_tensor(Tensor::full(dims, f32::NAN, &device));
+    let broken = tmp.path().join("nan.safetensors");
+    std::fs::write(
+        &broken,
+        checkpoint::to_bytes(&weights, &header.spec, &header.metadata).unwrap(),
+    )
+    .unwrap();
+    let policy = Policy::load(&broken, &LoadOptions::default(), &device).unwrap();
+    let e = err(policy.infer(&[good], 0));
+    assert!(
+        e.contains("non-finite action") && e.contains("no actions were returned"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_plain_policy_needs_only_the_encoder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dataset, cache, _) = setup(tmp.path(), 0);
+    let device = Device::flex();
+    let data = PolicyData::new(&dataset, cache, 4).unwrap();
+    let frozen =
+        oflow_trainer::stage2::Frozen::encoder_only(encoder_spec(), data.cache(), &device).unwrap();
+    let run = |variant: Variant, dir: &str| {
+        train_policy(
+            &config(variant, 2),
+            serde_json::json!({}),
+            &data,
+            &frozen,
+            &tmp.path().join(dir),
+            &device,
+            &PolicyRunOptions::default(),
+            |_| {},
+        )
+    };
+    run(Variant::Plain, "plain").unwrap();
+    let header = checkpoint::read_header(&tmp.path().join("plain").join(POLICY_FILE)).unwrap();
+    assert!(
+        !header
+            .metadata
+            .contains_key(checkpoint::KEY_FORESIGHT_SHA256)
+    );
+    let e = run(Variant::Oflow, "oflow").unwrap_err().to_string();
+    assert!(
+        e.contains("variant 'oflow'") && e.contains("--foresight"),
+        "{e}"
+    );
+    // Another encoder than the cache's is refused, naming both.
+    let other = EncoderSpec::PixelPatch(PixelPatchConfig {
+        patch: 14,
+        dim: 4,
+        seed: 1,
+        position_dim: 4,
+        position_scale: 1.0,
+    });
+    let e = oflow_trainer::stage2::Frozen::encoder_only(other, data.cache(), &device)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("encoder"), "{e}");
+}

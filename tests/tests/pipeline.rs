@@ -1,0 +1,230 @@
+//! The whole OFlow pipeline through the `oflow` binary with the tiny configs (what `cargo
+//! xtask smoke` runs): stage I, a `plain` base, the full model fine-tuned from it, closed-loop
+//! evaluation with JSON and GIFs, the same on the tiny DINOv2 fixture, and the refusals a user
+//! meets when pointing commands at the wrong files.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use oflow_tests::oflow_bin;
+use serde_json::Value;
+
+fn oflow(args: &[&str]) -> Output {
+    Command::new(oflow_bin())
+        .args(args)
+        .output()
+        .expect("run oflow")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = oflow(args);
+    assert!(
+        out.status.success(),
+        "oflow {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn failure(args: &[&str]) -> String {
+    let out = oflow(args);
+    assert!(!out.status.success(), "oflow {args:?} should fail");
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        !stderr.contains("panicked"),
+        "oflow {args:?} panicked: {stderr}"
+    );
+    stderr.lines().last().unwrap_or("").to_string()
+}
+
+fn config(name: &str) -> String {
+    format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 temp path")
+}
+
+/// Stage I, a plain base and `variant` fine-tuned from it; returns the policy file.
+fn pipeline(dir: &Path, stage1: &str, variant: &str) -> std::path::PathBuf {
+    let fs = dir.join("foresight");
+    ok(&[
+        "train-foresight",
+        "--config",
+        &config(stage1),
+        "--run-dir",
+        s(&fs),
+    ]);
+    let foresight = fs.join("foresight.safetensors");
+    let policy = config("tiny-policy.toml");
+    ok(&[
+        "train-policy",
+        "--config",
+        &policy,
+        "--variant",
+        "plain",
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&dir.join("plain")),
+    ]);
+    let init = dir.join("plain/policy.safetensors");
+    ok(&[
+        "train-policy",
+        "--config",
+        &policy,
+        "--variant",
+        variant,
+        "--foresight",
+        s(&foresight),
+        "--init",
+        s(&init),
+        "--run-dir",
+        s(&dir.join(variant)),
+    ]);
+    dir.join(variant).join("policy.safetensors")
+}
+
+fn eval(policy: &Path, tasks: &str, episodes: &str, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "eval",
+        "--policy",
+        s(policy),
+        "--task",
+        tasks,
+        "--episodes",
+        episodes,
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let out = ok(&args);
+    serde_json::from_slice(&out.stdout).expect("eval --json prints JSON")
+}
+
+#[test]
+fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let policy = pipeline(dir, "tiny.toml", "oflow");
+    for run in ["plain", "oflow"] {
+        for file in [
+            "policy.safetensors",
+            "metrics.jsonl",
+            "loss.png",
+            "config.toml",
+            "timing.json",
+        ] {
+            assert!(dir.join(run).join(file).exists(), "{run}/{file}");
+        }
+    }
+    let gifs = dir.join("gifs");
+    let report = eval(
+        &policy,
+        "reach,conveyor-pick",
+        "2",
+        &["--gifs", "1", "--gif-dir", s(&gifs), "--exec-horizon", "4"],
+    );
+    assert_eq!(report["episodes"], 4);
+    assert_eq!(report["variant"], "oflow");
+    for task in ["reach", "conveyor-pick"] {
+        let t = &report["tasks"][task];
+        let rate = t["success"].as_f64().unwrap();
+        let ci = t["ci95"].as_array().unwrap();
+        assert!((0.0..=1.0).contains(&rate), "{t}");
+        assert!(
+            ci[0].as_f64().unwrap() <= rate && rate <= ci[1].as_f64().unwrap(),
+            "{t}"
+        );
+        assert_eq!(t["episodes"], 2);
+    }
+    let latency = &report["latency"]["per_call_ms"];
+    for stage in ["encode", "foresight", "factorize", "vl", "action", "total"] {
+        assert!(
+            latency[stage].as_f64().unwrap() >= 0.0,
+            "{stage}: {latency}"
+        );
+    }
+    let written: Vec<String> = std::fs::read_dir(&gifs)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(written.len(), 2, "{written:?}");
+    assert!(written.iter().all(|n| n.ends_with(".gif")));
+    // Deterministic: the same evaluation twice gives the same numbers.
+    let again = eval(
+        &policy,
+        "reach,conveyor-pick",
+        "2",
+        &["--exec-horizon", "4"],
+    );
+    assert_eq!(report["tasks"], again["tasks"]);
+
+    let foresight = dir.join("foresight/foresight.safetensors");
+    let e = failure(&["eval", "--policy", s(&foresight), "--task", "reach"]);
+    assert!(e.contains("is 'foresight', expected 'policy'"), "{e}");
+    let e = failure(&[
+        "eval",
+        "--policy",
+        s(&policy),
+        "--task",
+        "reach",
+        "--exec-horizon",
+        "17",
+    ]);
+    assert!(e.contains("exceeds the policy's chunk of 16"), "{e}");
+    let e = failure(&["eval", "--policy", s(&policy), "--task", "fly"]);
+    assert!(e.contains("unknown task 'fly'"), "{e}");
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&dir.join("oflow")),
+    ]);
+    assert!(e.contains("already holds a run"), "{e}");
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--foresight",
+        s(&foresight),
+        "--init",
+        s(&foresight),
+        "--run-dir",
+        s(&dir.join("bad-init")),
+    ]);
+    assert!(e.contains("expected 'policy'"), "{e}");
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--foresight",
+        s(&policy),
+        "--run-dir",
+        s(&dir.join("bad-foresight")),
+    ]);
+    assert!(e.contains("policy.safetensors"), "{e}");
+    let e = failure(&["train-policy", "--config", &config("tiny-policy.toml")]);
+    assert!(e.contains("no foresight checkpoint"), "{e}");
+}
+
+#[test]
+fn tiny_pipeline_runs_on_the_dinov2_fixture() {
+    let tmp = tempfile::tempdir().unwrap();
+    let policy = pipeline(tmp.path(), "tiny-dinov2.toml", "no-oa");
+    let report = eval(&policy, "reach", "1", &[]);
+    assert_eq!(report["episodes"], 1);
+    assert_eq!(report["variant"], "no-oa");
+    let bytes = std::fs::read(&policy).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let metadata = header.metadata().clone().unwrap();
+    let encoder: Value = serde_json::from_str(&metadata["oflow.encoder"]).unwrap();
+    assert_eq!(encoder["kind"], "dinov2");
+    assert!(
+        encoder["weights_sha256"]
+            .as_str()
+            .is_some_and(|h| h.len() == 64)
+    );
+}

@@ -144,8 +144,22 @@ fn run_parallel(jobs: Vec<(Command, Option<PathBuf>, PathBuf)>) -> Result<()> {
         if running.is_empty() {
             return Ok(());
         }
-        let (mut child, line, log) = running.remove(0);
-        let status = child.wait()?;
+        // Whichever job ends first frees its core for the next one.
+        let finished = loop {
+            let mut done = None;
+            for (i, (child, _, _)) in running.iter_mut().enumerate() {
+                if let Some(status) = child.try_wait()? {
+                    done = Some((i, status));
+                    break;
+                }
+            }
+            match done {
+                Some(d) => break d,
+                None => std::thread::sleep(std::time::Duration::from_millis(200)),
+            }
+        };
+        let (i, status) = finished;
+        let (_, line, log) = running.remove(i);
         if !status.success() {
             for (mut c, _, _) in running {
                 let _ = c.kill();
@@ -169,7 +183,6 @@ fn read_json(path: &Path) -> Result<Value> {
 
 pub fn run(args: &[String]) -> Result<()> {
     let o = parse(args, "runs/demo")?;
-    let started = Instant::now();
     let dir = &o.run_dir;
     std::fs::create_dir_all(dir)?;
     phase("build oflow (release)", || {
@@ -333,7 +346,9 @@ pub fn run(args: &[String]) -> Result<()> {
         })?;
     }
     progress.step("figures", || figures(&oflow, dir, &stage1))?;
-    let total = started.elapsed().as_secs_f64();
+    // Phases run one after another, so their sum is the pipeline's wall time, also when an
+    // earlier invocation ran some of them.
+    let total: f64 = progress.timings.values().sum();
     report(dir, &o, &progress.timings, total)?;
     eprintln!(
         "demo finished in {:.1} min: {} and {}",

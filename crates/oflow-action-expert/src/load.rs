@@ -9,10 +9,9 @@
 
 use std::path::Path;
 
-use burn::store::{
-    ApplyError, KeyRemapper, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
-};
+use burn::store::{KeyRemapper, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use burn::tensor::Device;
+use oflow_nn::store::load_problems;
 
 use crate::{ActionExpertError, ActionHead, ActionHeadConfig};
 
@@ -62,33 +61,14 @@ pub fn load_gr00t(
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-    let mut problems = Vec::new();
-    for e in &result.errors {
-        problems.push(match e {
-            ApplyError::ShapeMismatch {
-                path,
-                expected,
-                found,
-            } => format!(
-                "tensor '{path}' has shape {:?}, expected {:?}",
-                found.as_slice(),
-                expected.as_slice()
-            ),
-            other => format!("{other:?}"),
-        });
-    }
-    let is_branch = |p: &str| p.contains("obj_") || p.contains(".objects.");
-    for (missing, _) in &result.missing {
-        if !is_branch(missing) {
-            problems.push(format!("tensor '{missing}' is missing"));
-        }
-    }
-    for unused in &result.unused {
-        // Backbone keys keep their own prefix after the remap; only head keys must match.
-        if !unused.starts_with("backbone.") && !unused.starts_with("_groot_model.backbone") {
-            problems.push(format!("tensor '{unused}' is not part of the action head"));
-        }
-    }
+    // The object branch is absent from GR00T checkpoints (it keeps its zero values), and
+    // backbone keys keep their own prefix after the remap; only head keys must match.
+    let problems = load_problems(
+        &result,
+        "the action head",
+        |p| p.contains("obj_") || p.contains(".objects."),
+        |p| p.starts_with("backbone.") || p.starts_with("_groot_model.backbone"),
+    );
     if !problems.is_empty() {
         return Err(ActionExpertError::Weights {
             path: path.to_path_buf(),

@@ -9,6 +9,7 @@ use std::path::Path;
 
 use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use burn::tensor::Device;
+use oflow_nn::store::load_problems;
 
 use crate::EncoderError;
 use crate::dinov2::{Dinov2, Dinov2Config};
@@ -65,32 +66,12 @@ pub fn load_weights(
             path: weights.to_path_buf(),
             message: e.to_string(),
         })?;
-    let mut problems = Vec::new();
-    for e in &result.errors {
-        problems.push(match e {
-            burn::store::ApplyError::ShapeMismatch {
-                path,
-                expected,
-                found,
-            } => {
-                format!(
-                    "tensor '{path}' has shape {:?}, expected {:?}",
-                    found.as_slice(),
-                    expected.as_slice()
-                )
-            }
-            other => format!("{other:?}"),
-        });
-    }
-    for (path, _) in &result.missing {
-        problems.push(format!("tensor '{path}' is missing"));
-    }
-    for path in &result.unused {
-        problems.push(format!(
-            "tensor '{path}' is not part of a {} model",
-            config.model_type
-        ));
-    }
+    let problems = load_problems(
+        &result,
+        &format!("a {} model", config.model_type),
+        |_| false,
+        |_| false,
+    );
     if !problems.is_empty() {
         return Err(EncoderError::Weights {
             path: weights.to_path_buf(),

@@ -10,8 +10,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
+use oflow_nn::store::{load_problems, safetensors_metadata, to_safetensors};
 
 use crate::{Foresight, ForesightConfig, ForesightError};
 
@@ -49,19 +50,12 @@ pub fn to_bytes(
             "the 'model' table of oflow.config differs from the model being saved".into(),
         ));
     }
-    let mut store = SafetensorsStore::from_bytes(None);
-    for (k, v) in metadata {
-        store = store.metadata(k.clone(), v.clone());
-    }
-    store = store
-        .metadata(KEY_KIND, KIND)
-        .metadata(KEY_FORMAT_VERSION, FORMAT_VERSION);
-    model
-        .save_into(&mut store)
-        .map_err(|e| ForesightError::Config(format!("serializing weights: {e}")))?;
-    store
-        .get_bytes()
-        .map_err(|e| ForesightError::Config(format!("serializing weights: {e}")))
+    to_safetensors(
+        model,
+        metadata,
+        &[(KEY_KIND, KIND), (KEY_FORMAT_VERSION, FORMAT_VERSION)],
+    )
+    .map_err(ForesightError::Config)
 }
 
 fn model_config(config_json: &str) -> Result<ForesightConfig, String> {
@@ -80,20 +74,7 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, ForesightE
 }
 
 fn metadata_of(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, String>, ForesightError> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
-        file_err(
-            path,
-            format!("not a readable safetensors file ({e}): truncated or another format?"),
-        )
-    })?;
-    // The header parsed; make sure the data it describes is all there.
-    safetensors::SafeTensors::deserialize(bytes)
-        .map_err(|e| file_err(path, format!("tensor data is incomplete ({e}): truncated?")))?;
-    Ok(meta
-        .metadata()
-        .clone()
-        .map(|m| m.into_iter().collect())
-        .unwrap_or_default())
+    safetensors_metadata(bytes).map_err(|m| file_err(path, m))
 }
 
 /// Load a foresight checkpoint: the model and all its metadata.
@@ -137,34 +118,7 @@ pub fn load(
     let result = model
         .load_from(&mut store)
         .map_err(|e| file_err(path, e.to_string()))?;
-    let mut problems: Vec<String> = result
-        .errors
-        .iter()
-        .map(|e| match e {
-            ApplyError::ShapeMismatch {
-                path,
-                expected,
-                found,
-            } => format!(
-                "tensor '{path}' has shape {:?}, the config needs {:?}",
-                found.as_slice(),
-                expected.as_slice()
-            ),
-            other => format!("{other:?}"),
-        })
-        .collect();
-    problems.extend(
-        result
-            .missing
-            .iter()
-            .map(|(p, _)| format!("tensor '{p}' is missing")),
-    );
-    problems.extend(
-        result
-            .unused
-            .iter()
-            .map(|p| format!("tensor '{p}' is not part of the configured model")),
-    );
+    let problems = load_problems(&result, "the configured model", |_| false, |_| false);
     if !problems.is_empty() {
         return Err(file_err(
             path,

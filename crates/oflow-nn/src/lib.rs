@@ -32,6 +32,7 @@ pub mod noise;
 pub mod norm;
 pub mod params;
 pub mod rope;
+pub mod store;
 
 pub use attention::{Attention, AttentionConfig, AttentionMask, KeyValue};
 pub use embedding::{SinusoidalConfig, TimestepEmbedder, TimestepEmbedderConfig};

@@ -13,10 +13,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::module::Module;
-use burn::store::{ApplyError, ModuleSnapshot, SafetensorsStore};
+use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use oflow_action_expert::ActionHead;
 use oflow_foresight::Foresight;
+use oflow_nn::store::{load_problems, safetensors_metadata, to_safetensors};
 
 use crate::{Normalization, PolicyError, PolicySpec};
 
@@ -90,19 +91,12 @@ pub fn to_bytes(
             "policy metadata lacks '{KEY_NORMALIZATION}'"
         )));
     }
-    let mut store = SafetensorsStore::from_bytes(None);
-    for (k, v) in metadata {
-        store = store.metadata(k.clone(), v.clone());
-    }
-    store = store
-        .metadata(KEY_KIND, KIND)
-        .metadata(KEY_FORMAT_VERSION, FORMAT_VERSION);
-    weights
-        .save_into(&mut store)
-        .map_err(|e| PolicyError::Config(format!("serializing weights: {e}")))?;
-    store
-        .get_bytes()
-        .map_err(|e| PolicyError::Config(format!("serializing weights: {e}")))
+    to_safetensors(
+        weights,
+        metadata,
+        &[(KEY_KIND, KIND), (KEY_FORMAT_VERSION, FORMAT_VERSION)],
+    )
+    .map_err(PolicyError::Config)
 }
 
 fn spec_of(metadata: &BTreeMap<String, String>) -> Result<PolicySpec, String> {
@@ -129,19 +123,7 @@ pub struct PolicyHeader {
 
 /// Read and check the metadata of `bytes` (the contents of `path`).
 pub fn header(path: &Path, bytes: &[u8]) -> Result<PolicyHeader, PolicyError> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
-        file_err(
-            path,
-            format!("not a readable safetensors file ({e}): truncated or another format?"),
-        )
-    })?;
-    safetensors::SafeTensors::deserialize(bytes)
-        .map_err(|e| file_err(path, format!("tensor data is incomplete ({e}): truncated?")))?;
-    let metadata: BTreeMap<String, String> = meta
-        .metadata()
-        .clone()
-        .map(|m| m.into_iter().collect())
-        .unwrap_or_default();
+    let metadata = safetensors_metadata(bytes).map_err(|m| file_err(path, m))?;
     let kind = metadata.get(KEY_KIND).map(String::as_str).unwrap_or("");
     if kind != KIND {
         return Err(file_err(
@@ -208,7 +190,7 @@ pub fn load(path: &Path, device: &Device) -> Result<(PolicyHeader, PolicyWeights
     let result = weights
         .load_from(&mut store)
         .map_err(|e| file_err(path, e.to_string()))?;
-    let problems = load_problems(&result, |_| false);
+    let problems = load_problems(&result, "the configured policy", |_| false, |_| false);
     if !problems.is_empty() {
         return Err(file_err(
             path,
@@ -240,11 +222,10 @@ pub fn init_head_from(path: &Path, head: &mut ActionHead) -> Result<PolicyHeader
         .load_from(&mut store)
         .map_err(|e| file_err(path, e.to_string()))?;
     let is_branch = |p: &str| p.contains("obj_") || p.contains(".objects.");
-    let problems: Vec<String> = load_problems(&result, is_branch)
-        .into_iter()
-        // The foresight tensors of the file are not part of the head.
-        .filter(|p| !p.contains("'foresight."))
-        .collect();
+    // The foresight tensors of the file are not part of the head.
+    let problems = load_problems(&result, "the configured action head", is_branch, |p| {
+        p.starts_with("foresight.")
+    });
     if !problems.is_empty() {
         return Err(file_err(
             path,
@@ -255,40 +236,4 @@ pub fn init_head_from(path: &Path, head: &mut ActionHead) -> Result<PolicyHeader
         ));
     }
     Ok(header)
-}
-
-fn load_problems(
-    result: &burn::store::ApplyResult,
-    may_be_missing: impl Fn(&str) -> bool,
-) -> Vec<String> {
-    let mut problems: Vec<String> = result
-        .errors
-        .iter()
-        .map(|e| match e {
-            ApplyError::ShapeMismatch {
-                path,
-                expected,
-                found,
-            } => format!(
-                "tensor '{path}' has shape {:?}, expected {:?}",
-                found.as_slice(),
-                expected.as_slice()
-            ),
-            other => format!("{other:?}"),
-        })
-        .collect();
-    problems.extend(
-        result
-            .missing
-            .iter()
-            .filter(|(p, _)| !may_be_missing(p))
-            .map(|(p, _)| format!("tensor '{p}' is missing")),
-    );
-    problems.extend(
-        result
-            .unused
-            .iter()
-            .map(|p| format!("tensor '{p}' is not part of the configured policy")),
-    );
-    problems
 }

@@ -266,6 +266,70 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ 
     }
 }
 
+/// Write the optimizer state and the state file that ties it to the checkpoint already
+/// serialized in `checkpoint` (written first). The state file is written last: a crash between
+/// the writes leaves hashes that do not match, and resume refuses instead of pairing weights
+/// with another step's optimizer state.
+pub(crate) fn commit_checkpoint(
+    dir: &Path,
+    step: u64,
+    checkpoint: (&str, &[u8]),
+    optim: &ModuleOptimizer,
+    train_weights_sha256: Option<String>,
+) -> Result<(), TrainError> {
+    let state = optim
+        .into_bytes()
+        .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
+    write_atomic(&dir.join(checkpoint.0), checkpoint.1)?;
+    write_atomic(&dir.join(OPTIMIZER_FILE), &state)?;
+    let record = TrainerState {
+        step,
+        checkpoint_sha256: sha256_bytes(checkpoint.1),
+        optimizer_sha256: sha256_bytes(&state),
+        train_weights_sha256,
+    };
+    write_atomic(
+        &dir.join(STATE_FILE),
+        serde_json::to_string_pretty(&record)
+            .expect("state serializes")
+            .as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// Read the state file of a run folder and the checkpoint and optimizer files it vouches for,
+/// refusing files whose hashes do not match it.
+pub(crate) fn read_checkpoint(
+    dir: &Path,
+    checkpoint_file: &str,
+) -> Result<(TrainerState, Vec<u8>, Vec<u8>), TrainError> {
+    let state_path = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
+        path: state_path.clone(),
+        message: format!("{e}: nothing to resume (start without --resume)"),
+    })?;
+    let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
+        path: state_path.clone(),
+        message: e.to_string(),
+    })?;
+    let ckpt = dir.join(checkpoint_file);
+    let opt = dir.join(OPTIMIZER_FILE);
+    let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
+    let optim_bytes = std::fs::read(&opt).map_err(io(&opt))?;
+    if sha256_bytes(&weights) != state.checkpoint_sha256
+        || sha256_bytes(&optim_bytes) != state.optimizer_sha256
+    {
+        return Err(TrainError::Resume(format!(
+            "{} and {} do not belong to step {} recorded in {} (interrupted while saving?)",
+            ckpt.display(),
+            opt.display(),
+            state.step,
+            state_path.display()
+        )));
+    }
+    Ok((state, weights, optim_bytes))
+}
+
 struct Run<'a> {
     dir: &'a Path,
     config: &'a ForesightTrainConfig,
@@ -291,59 +355,24 @@ impl Run<'_> {
             }
             None => (checkpoint::to_bytes(model, &metadata)?, None),
         };
-        let state = optim
-            .into_bytes()
-            .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
-        let ckpt = self.dir.join(CHECKPOINT_FILE);
-        let opt = self.dir.join(OPTIMIZER_FILE);
-        write_atomic(&ckpt, &weights)?;
         if let Some(raw) = &train_weights {
             write_atomic(&self.dir.join(TRAIN_WEIGHTS_FILE), raw)?;
         }
-        write_atomic(&opt, &state)?;
-        // Written last: a crash between the writes leaves hashes that do not match, and resume
-        // refuses instead of pairing weights with another step's optimizer state.
-        let record = TrainerState {
+        commit_checkpoint(
+            self.dir,
             step,
-            checkpoint_sha256: sha256_bytes(&weights),
-            optimizer_sha256: sha256_bytes(&state),
-            train_weights_sha256: train_weights.as_deref().map(sha256_bytes),
-        };
-        write_atomic(
-            &self.dir.join(STATE_FILE),
-            serde_json::to_string_pretty(&record)
-                .expect("state serializes")
-                .as_bytes(),
-        )?;
-        Ok(())
+            (CHECKPOINT_FILE, &weights),
+            optim,
+            train_weights.as_deref().map(sha256_bytes),
+        )
     }
 
     /// Load the checkpoint, EMA and optimizer state for resuming.
     fn restore(&self, device: &Device) -> Result<Restored, TrainError> {
+        let (state, _, optim_bytes) = read_checkpoint(self.dir, CHECKPOINT_FILE)?;
         let state_path = self.dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
-            path: state_path.clone(),
-            message: format!("{e}: nothing to resume (start without --resume)"),
-        })?;
-        let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
-            path: state_path.clone(),
-            message: e.to_string(),
-        })?;
         let ckpt = self.dir.join(CHECKPOINT_FILE);
         let opt = self.dir.join(OPTIMIZER_FILE);
-        let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
-        let optim_bytes = std::fs::read(&opt).map_err(io(&opt))?;
-        if sha256_bytes(&weights) != state.checkpoint_sha256
-            || sha256_bytes(&optim_bytes) != state.optimizer_sha256
-        {
-            return Err(TrainError::Resume(format!(
-                "{} and {} do not belong to step {} recorded in {} (interrupted while saving?)",
-                ckpt.display(),
-                opt.display(),
-                state.step,
-                state_path.display()
-            )));
-        }
         let (saved_model, metadata) = checkpoint::load(&ckpt, device)?;
         let saved: serde_json::Value = serde_json::from_str(&metadata[KEY_CONFIG])
             .map_err(|e| TrainError::Resume(format!("{}: {KEY_CONFIG}: {e}", ckpt.display())))?;

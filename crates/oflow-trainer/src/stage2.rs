@@ -30,7 +30,7 @@ use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use oflow_action_expert::{ActionHead, ActionHeadConfig, ObjectTokens};
-use oflow_core::artifact::{sha256_bytes, sha256_file, write_atomic};
+use oflow_core::artifact::sha256_file;
 use oflow_data::{ACTION_KEY, LeRobotDataset, STATE_KEY, action_chunk};
 use oflow_encoder::EncoderSpec;
 use oflow_factorization::FactorizerConfig;
@@ -49,16 +49,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
 use crate::schedule::{Decay, LrSchedule};
-use crate::stage1::{TrainerState, average_and_clip, io, truncate_metrics};
+use crate::stage1::{average_and_clip, commit_checkpoint, io, read_checkpoint, truncate_metrics};
 
 /// The policy file inside a run folder.
 pub const POLICY_FILE: &str = "policy.safetensors";
-/// Optimizer state file.
-pub const OPTIMIZER_FILE: &str = "optimizer.bin";
-/// Resume bookkeeping.
-pub const STATE_FILE: &str = "trainer_state.json";
-/// Per-step metrics.
-pub const METRICS_FILE: &str = "metrics.jsonl";
+/// The optimizer state, resume bookkeeping and metrics files are named as in stage I.
+pub use crate::stage1::{METRICS_FILE, OPTIMIZER_FILE, STATE_FILE};
 
 /// Latent caches up to this size (as f32) are read into memory once.
 const IN_MEMORY_BYTES: usize = 2 << 30;
@@ -569,24 +565,7 @@ impl Run<'_> {
             foresight: self.foresight.clone(),
         };
         let bytes = checkpoint::to_bytes(&weights, self.spec, &metadata)?;
-        let state = optim
-            .into_bytes()
-            .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
-        write_atomic(&self.dir.join(POLICY_FILE), &bytes)?;
-        write_atomic(&self.dir.join(OPTIMIZER_FILE), &state)?;
-        let record = TrainerState {
-            step,
-            checkpoint_sha256: sha256_bytes(&bytes),
-            optimizer_sha256: sha256_bytes(&state),
-            train_weights_sha256: None,
-        };
-        write_atomic(
-            &self.dir.join(STATE_FILE),
-            serde_json::to_string_pretty(&record)
-                .expect("state serializes")
-                .as_bytes(),
-        )?;
-        Ok(())
+        commit_checkpoint(self.dir, step, (POLICY_FILE, &bytes), optim, None)
     }
 
     fn restore(
@@ -594,30 +573,9 @@ impl Run<'_> {
         settings: &PolicyTrainSettings,
         device: &Device,
     ) -> Result<(ActionHead, ModuleOptimizer, u64), TrainError> {
-        let state_path = self.dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::Io {
-            path: state_path.clone(),
-            message: format!("{e}: nothing to resume (start without --resume)"),
-        })?;
-        let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
-            path: state_path.clone(),
-            message: e.to_string(),
-        })?;
+        let (state, _, optim_bytes) = read_checkpoint(self.dir, POLICY_FILE)?;
         let ckpt = self.dir.join(POLICY_FILE);
         let opt = self.dir.join(OPTIMIZER_FILE);
-        let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
-        let optim_bytes = std::fs::read(&opt).map_err(io(&opt))?;
-        if sha256_bytes(&weights) != state.checkpoint_sha256
-            || sha256_bytes(&optim_bytes) != state.optimizer_sha256
-        {
-            return Err(TrainError::Resume(format!(
-                "{} and {} do not belong to step {} recorded in {} (interrupted while saving?)",
-                ckpt.display(),
-                opt.display(),
-                state.step,
-                state_path.display()
-            )));
-        }
         let (header, saved) = checkpoint::load(&ckpt, device)?;
         let now: serde_json::Value =
             serde_json::from_str(&self.metadata[checkpoint::KEY_CONFIG]).expect("config is JSON");

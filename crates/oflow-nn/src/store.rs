@@ -1,0 +1,89 @@
+//! Safetensors plumbing shared by every checkpoint format of the project: serializing a module
+//! with string metadata, reading (and checking) a file's metadata, and readable reports of a
+//! weights load (every problem burn-store's `ApplyResult` records, one sentence per tensor, so
+//! loaders of every model name the offending tensor the same way). It defines no format: kinds,
+//! versions and required keys belong to each checkpoint module.
+
+use burn::store::{ApplyError, ApplyResult};
+
+/// One message per problem of `result`: shape mismatches, missing tensors (unless
+/// `may_be_missing` accepts them) and tensors the module has no place for (unless
+/// `may_be_unused` accepts them; `unused_what` completes "is not part of …").
+pub fn load_problems(
+    result: &ApplyResult,
+    unused_what: &str,
+    may_be_missing: impl Fn(&str) -> bool,
+    may_be_unused: impl Fn(&str) -> bool,
+) -> Vec<String> {
+    let mut problems: Vec<String> = result
+        .errors
+        .iter()
+        .map(|e| match e {
+            ApplyError::ShapeMismatch {
+                path,
+                expected,
+                found,
+            } => format!(
+                "tensor '{path}' has shape {:?}, expected {:?}",
+                found.as_slice(),
+                expected.as_slice()
+            ),
+            other => format!("{other:?}"),
+        })
+        .collect();
+    problems.extend(
+        result
+            .missing
+            .iter()
+            .filter(|(p, _)| !may_be_missing(p))
+            .map(|(p, _)| format!("tensor '{p}' is missing")),
+    );
+    problems.extend(
+        result
+            .unused
+            .iter()
+            .filter(|p| !may_be_unused(p))
+            .map(|p| format!("tensor '{p}' is not part of {unused_what}")),
+    );
+    problems
+}
+
+/// Serialize `module` to safetensors bytes with string metadata (`metadata`, then `extra`,
+/// which wins on a repeated key). Errors are burn-store's, as text.
+pub fn to_safetensors<M: burn::module::Module>(
+    module: &M,
+    metadata: &std::collections::BTreeMap<String, String>,
+    extra: &[(&str, &str)],
+) -> Result<Vec<u8>, String> {
+    use burn::store::ModuleSnapshot;
+    let mut store = burn::store::SafetensorsStore::from_bytes(None);
+    for (k, v) in metadata {
+        store = store.metadata(k.clone(), v.clone());
+    }
+    for (k, v) in extra {
+        store = store.metadata(*k, *v);
+    }
+    module
+        .save_into(&mut store)
+        .map_err(|e| format!("serializing weights: {e}"))?;
+    store
+        .get_bytes()
+        .map_err(|e| format!("serializing weights: {e}"))
+}
+
+/// The `__metadata__` of safetensors `bytes`, after checking that the header parses and that
+/// the tensor data it describes is all there (a truncated file is refused, not half-read).
+pub fn safetensors_metadata(
+    bytes: &[u8],
+) -> Result<std::collections::BTreeMap<String, String>, String> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| {
+        format!("not a readable safetensors file ({e}): truncated or another format?")
+    })?;
+    safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("tensor data is incomplete ({e}): truncated?"))?;
+    Ok(meta
+        .metadata()
+        .clone()
+        .map(|m| m.into_iter().collect())
+        .unwrap_or_default())
+}

@@ -44,6 +44,8 @@ const FINETUNE_LR: &str = "1e-4";
 const TIMING_STEPS: u64 = 100;
 /// Episodes per task and perturbation in `--robustness`.
 const ROBUSTNESS_EPISODES: usize = 20;
+/// The phase `--robustness` adds (not counted against the 30-minute budget).
+const ROBUSTNESS_PHASE: &str = "evaluate under perturbations";
 /// First evaluation seed (demonstrations use seeds from 0).
 const EVAL_SEED: &str = "10000";
 
@@ -326,7 +328,7 @@ pub fn run(args: &[String]) -> Result<()> {
         run_parallel(jobs)
     })?;
     if o.robustness {
-        progress.step("evaluate under perturbations", || {
+        progress.step(ROBUSTNESS_PHASE, || {
             let n = ROBUSTNESS_EPISODES.to_string();
             let mut jobs = Vec::new();
             for p in PERTURBATIONS {
@@ -660,10 +662,15 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
             "not met"
         }
     ));
+    let without: f64 = timings
+        .iter()
+        .filter(|(k, _)| k.as_str() != ROBUSTNESS_PHASE)
+        .map(|(_, s)| s)
+        .sum();
     md.push_str(&format!(
-        "- Demo within 30 minutes: **{:.1} min**, {}.\n",
-        total / 60.0,
-        if total <= 1800.0 { "met" } else { "not met" }
+        "- Demo (without `--robustness`) within 30 minutes: **{:.1} min**, {}.\n",
+        without / 60.0,
+        if without <= 1800.0 { "met" } else { "not met" }
     ));
     if o.robustness {
         md.push_str("\n## Robustness: mean success (%) over tasks per perturbation\n\n| variant |");

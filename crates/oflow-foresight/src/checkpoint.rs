@@ -10,9 +10,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
-use oflow_nn::store::{load_problems, safetensors_metadata, to_safetensors};
+use oflow_nn::store::{load_exact, safetensors_metadata, to_safetensors};
 
 use crate::{Foresight, ForesightConfig, ForesightError};
 
@@ -112,18 +111,11 @@ pub fn load(
     let mut model = config
         .init(device)
         .map_err(|e| file_err(path, e.to_string()))?;
-    let mut store = SafetensorsStore::from_bytes(Some(bytes))
-        .validate(false)
-        .allow_partial(true);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| file_err(path, e.to_string()))?;
-    let problems = load_problems(&result, "the configured model", |_| false, |_| false);
-    if !problems.is_empty() {
-        return Err(file_err(
+    load_exact(&mut model, bytes, "the configured model").map_err(|problems| {
+        file_err(
             path,
-            format!("weights do not match oflow.config: {}", problems.join("; ")),
-        ));
-    }
+            format!("weights do not match oflow.config: {problems}"),
+        )
+    })?;
     Ok((model, metadata))
 }

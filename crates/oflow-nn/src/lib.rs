@@ -1,7 +1,9 @@
 //! Neural building blocks shared by oflow's models: the project's single flow-matching
 //! convention ([`flow`]: path, target, time samplers, Euler integration), deterministic noise
-//! ([`noise`]), stable parameter ids for resumable optimizers ([`params`]), and the DiT layers ([`embedding`], [`norm`], [`attention`], [`rope`]) that the
-//! foresight model and the action expert are built from.
+//! ([`noise`]), stable parameter ids for resumable optimizers ([`params`]), the safetensors
+//! plumbing every checkpoint format shares ([`store`]), and the DiT layers ([`embedding`],
+//! [`norm`], [`attention`], [`rope`]) that the foresight model and the action expert are built
+//! from.
 //!
 //! What it does not do: define a model, own a training loop, or read data. Models compose
 //! these pieces and keep their own weight names.

@@ -87,3 +87,24 @@ pub fn safetensors_metadata(
         .map(|m| m.into_iter().collect())
         .unwrap_or_default())
 }
+
+/// Fill `module` from safetensors `bytes` by module path, requiring every tensor to be there
+/// with the module's shape and no tensor to be left over; the error lists every problem
+/// (`unused_what` as in [`load_problems`]).
+pub fn load_exact<M: burn::module::Module>(
+    module: &mut M,
+    bytes: Vec<u8>,
+    unused_what: &str,
+) -> Result<(), String> {
+    use burn::store::ModuleSnapshot;
+    let mut store = burn::store::SafetensorsStore::from_bytes(Some(bytes))
+        .validate(false)
+        .allow_partial(true);
+    let result = module.load_from(&mut store).map_err(|e| e.to_string())?;
+    let problems = load_problems(&result, unused_what, |_| false, |_| false);
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(problems.join("; "))
+    }
+}

@@ -17,7 +17,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use oflow_action_expert::ActionHead;
 use oflow_foresight::Foresight;
-use oflow_nn::store::{load_problems, safetensors_metadata, to_safetensors};
+use oflow_nn::store::{load_exact, load_problems, safetensors_metadata, to_safetensors};
 
 use crate::{Normalization, PolicyError, PolicySpec};
 
@@ -184,22 +184,12 @@ pub fn load(path: &Path, device: &Device) -> Result<(PolicyHeader, PolicyWeights
     let header = header(path, &bytes)?;
     let mut weights =
         PolicyWeights::init(&header.spec, 0, device).map_err(|e| file_err(path, e.to_string()))?;
-    let mut store = SafetensorsStore::from_bytes(Some(bytes))
-        .validate(false)
-        .allow_partial(true);
-    let result = weights
-        .load_from(&mut store)
-        .map_err(|e| file_err(path, e.to_string()))?;
-    let problems = load_problems(&result, "the configured policy", |_| false, |_| false);
-    if !problems.is_empty() {
-        return Err(file_err(
+    load_exact(&mut weights, bytes, "the configured policy").map_err(|problems| {
+        file_err(
             path,
-            format!(
-                "weights do not match oflow.config.policy: {}",
-                problems.join("; ")
-            ),
-        ));
-    }
+            format!("weights do not match oflow.config.policy: {problems}"),
+        )
+    })?;
     Ok((header, weights))
 }
 

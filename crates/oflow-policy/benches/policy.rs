@@ -58,6 +58,7 @@ fn spec(size: &Size) -> PolicySpec {
             std: vec![1.0; c],
         }),
         state_dim: 6,
+        state_indices: None,
         action_dim: 3,
         embodiment: 0,
     };

@@ -356,7 +356,8 @@ impl Policy {
         let mut b = 0;
         for state in states {
             b += 1;
-            self.normalization.state.push_padded(state, s, &mut data);
+            self.spec
+                .push_model_state(&self.normalization.state, state, &mut data);
         }
         Tensor::from_data(TensorData::new(data, [b, 1, s]), &self.device)
     }

@@ -102,6 +102,10 @@ pub struct PolicySpec {
     pub foresight: Option<ForesightSpec>,
     /// Real state values per observation (padded to `head.max_state_dim`).
     pub state_dim: usize,
+    /// The state entries the action expert sees, in order (default: all). Observations still
+    /// carry all `state_dim` values; e.g. `[0, 1, 4, 5]` hides the simulator's velocities.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_indices: Option<Vec<usize>>,
     /// Real action values per step (padded to `head.action_dim`).
     pub action_dim: usize,
     /// Embodiment slot of the category-specific layers.
@@ -157,6 +161,16 @@ impl PolicySpec {
                 self.state_dim, self.head.max_state_dim
             ));
         }
+        if let Some(indices) = &self.state_indices
+            && (indices.is_empty()
+                || indices.len() > self.head.max_state_dim
+                || indices.iter().any(|&i| i >= self.state_dim))
+        {
+            return bad(format!(
+                "state_indices = {indices:?} must pick 1..={} of the {} state entries",
+                self.head.max_state_dim, self.state_dim
+            ));
+        }
         if self.action_dim == 0 || self.action_dim > self.head.action_dim {
             return bad(format!(
                 "action_dim = {} must be in 1..={} (head.action_dim)",
@@ -200,6 +214,25 @@ impl PolicySpec {
             _ => {}
         }
         Ok(())
+    }
+}
+
+impl PolicySpec {
+    /// Append what the action expert sees of one raw state: the selected entries, normalized,
+    /// zero-padded to `head.max_state_dim`. The trainer and the policy both call this.
+    pub fn push_model_state(&self, stats: &MinMax, state: &[f32], out: &mut Vec<f32>) {
+        let width = self.head.max_state_dim;
+        let start = out.len();
+        match &self.state_indices {
+            None => out.extend(
+                state
+                    .iter()
+                    .enumerate()
+                    .map(|(i, v)| stats.normalize(i, *v)),
+            ),
+            Some(indices) => out.extend(indices.iter().map(|&i| stats.normalize(i, state[i]))),
+        }
+        out.resize(start + width, 0.0);
     }
 }
 
@@ -300,6 +333,45 @@ mod tests {
         assert_eq!(stats.denormalize(1, 0.7), 5.0);
         // Outside the data range: clamped.
         assert_eq!(stats.denormalize(0, 3.0), 4.0);
+    }
+
+    #[test]
+    fn the_model_sees_the_selected_state_entries_normalized_and_padded() {
+        let mut spec = PolicySpec {
+            variant: Variant::Plain,
+            head: ActionHeadConfig {
+                max_state_dim: 5,
+                ..ActionHeadConfig::gr00t_n15()
+            },
+            factorizer: FactorizerConfig::default(),
+            patch_pool: 1,
+            vl: StandInConfig::default(),
+            encoder: EncoderSpec::PixelPatch(Default::default()),
+            grid: [16, 16],
+            foresight: None,
+            state_dim: 3,
+            state_indices: None,
+            action_dim: 2,
+            embodiment: 0,
+        };
+        let stats = MinMax {
+            min: vec![0.0, 0.0, 0.0],
+            max: vec![2.0, 4.0, 8.0],
+        };
+        let mut out = Vec::new();
+        spec.push_model_state(&stats, &[1.0, 4.0, 0.0], &mut out);
+        assert_eq!(out, vec![0.0, 1.0, -1.0, 0.0, 0.0]);
+        spec.state_indices = Some(vec![2, 0]);
+        spec.validate().unwrap();
+        out.clear();
+        spec.push_model_state(&stats, &[1.0, 4.0, 0.0], &mut out);
+        assert_eq!(out, vec![-1.0, 0.0, 0.0, 0.0, 0.0]);
+        spec.state_indices = Some(vec![3]);
+        let err = spec.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("state_indices = [3]") && err.contains("3 state entries"),
+            "{err}"
+        );
     }
 
     #[test]

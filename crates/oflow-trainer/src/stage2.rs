@@ -85,6 +85,9 @@ pub struct PolicyTemplate {
     /// Embodiment slot (default 0).
     #[serde(default)]
     pub embodiment: usize,
+    /// The state entries the action expert sees (default: all).
+    #[serde(default)]
+    pub state_indices: Option<Vec<usize>>,
 }
 
 /// Optimization settings of stage II (`[train]`); defaults are GR00T's fine-tuning recipe.
@@ -468,6 +471,7 @@ pub fn resolve_spec(
         grid: m.grid,
         foresight,
         state_dim: data.state_dim,
+        state_indices: template.state_indices.clone(),
         action_dim: data.action_dim,
         embodiment: template.embodiment,
     };
@@ -779,9 +783,7 @@ pub fn train_policy(
         let mut mask = Vec::with_capacity(b * h * a);
         for &i in &picks {
             let sample = &data.samples[i];
-            data.normalization
-                .state
-                .push_padded(&sample.state, s, &mut states);
+            spec.push_model_state(&data.normalization.state, &sample.state, &mut states);
             for (k, row) in sample.actions.chunks_exact(data.action_dim).enumerate() {
                 data.normalization.action.push_padded(row, a, &mut actions);
                 let real = if sample.mask[k] { 1.0 } else { 0.0 };

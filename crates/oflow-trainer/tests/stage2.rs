@@ -185,6 +185,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
                 ..Default::default()
             },
             embodiment: 0,
+            state_indices: None,
         },
         train: PolicyTrainSettings {
             steps,

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::tensor::Device;
-use oflow_nn::store::{load_exact, safetensors_metadata, to_safetensors};
+use oflow_nn::store::{check_kind_version, load_exact, safetensors_metadata, to_safetensors};
 
 use crate::{Foresight, ForesightConfig, ForesightError};
 
@@ -20,10 +20,8 @@ pub const FORMAT_VERSION: &str = "1";
 /// `oflow.kind` of foresight checkpoints.
 pub const KIND: &str = "foresight";
 
-/// Metadata key of the format version.
-pub const KEY_FORMAT_VERSION: &str = "oflow.format_version";
-/// Metadata key of the kind.
-pub const KEY_KIND: &str = "oflow.kind";
+/// Metadata keys of the kind and the format version, shared by every checkpoint format.
+pub use oflow_nn::store::{KEY_FORMAT_VERSION, KEY_KIND};
 /// Metadata key of the resolved config (JSON, with the architecture under `model`).
 pub const KEY_CONFIG: &str = "oflow.config";
 
@@ -83,27 +81,8 @@ pub fn load(
 ) -> Result<(Foresight, BTreeMap<String, String>), ForesightError> {
     let bytes = std::fs::read(path).map_err(|e| file_err(path, e.to_string()))?;
     let metadata = metadata_of(path, &bytes)?;
-    let kind = metadata.get(KEY_KIND).map(String::as_str).unwrap_or("");
-    if kind != KIND {
-        return Err(file_err(
-            path,
-            format!(
-                "{KEY_KIND} is '{kind}', expected '{KIND}': this is not a foresight checkpoint"
-            ),
-        ));
-    }
-    let version = metadata
-        .get(KEY_FORMAT_VERSION)
-        .map(String::as_str)
-        .unwrap_or("");
-    if version != FORMAT_VERSION {
-        return Err(file_err(
-            path,
-            format!(
-                "{KEY_FORMAT_VERSION} is '{version}', this build reads version {FORMAT_VERSION}"
-            ),
-        ));
-    }
+    check_kind_version(&metadata, KIND, FORMAT_VERSION, "a foresight checkpoint")
+        .map_err(|m| file_err(path, m))?;
     let config_json = metadata
         .get(KEY_CONFIG)
         .ok_or_else(|| file_err(path, format!("metadata lacks '{KEY_CONFIG}'")))?;

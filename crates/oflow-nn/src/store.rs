@@ -6,6 +6,37 @@
 
 use burn::store::{ApplyError, ApplyResult};
 
+/// Metadata key naming what a checkpoint holds (`foresight`, `policy`, …).
+pub const KEY_KIND: &str = "oflow.kind";
+/// Metadata key of a checkpoint's layout version.
+pub const KEY_FORMAT_VERSION: &str = "oflow.format_version";
+
+/// Refuse metadata whose [`KEY_KIND`] is not `kind` or whose [`KEY_FORMAT_VERSION`] is not
+/// `version`; `what` names the expected file in the message ("a policy checkpoint").
+pub fn check_kind_version(
+    metadata: &std::collections::BTreeMap<String, String>,
+    kind: &str,
+    version: &str,
+    what: &str,
+) -> Result<(), String> {
+    let found = metadata.get(KEY_KIND).map(String::as_str).unwrap_or("");
+    if found != kind {
+        return Err(format!(
+            "{KEY_KIND} is '{found}', expected '{kind}': this is not {what}"
+        ));
+    }
+    let found = metadata
+        .get(KEY_FORMAT_VERSION)
+        .map(String::as_str)
+        .unwrap_or("");
+    if found != version {
+        return Err(format!(
+            "{KEY_FORMAT_VERSION} is '{found}', this build reads version {version}"
+        ));
+    }
+    Ok(())
+}
+
 /// One message per problem of `result`: shape mismatches, missing tensors (unless
 /// `may_be_missing` accepts them) and tensors the module has no place for (unless
 /// `may_be_unused` accepts them; `unused_what` completes "is not part of …").

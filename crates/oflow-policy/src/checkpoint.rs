@@ -17,7 +17,9 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use oflow_action_expert::ActionHead;
 use oflow_foresight::Foresight;
-use oflow_nn::store::{load_exact, load_problems, safetensors_metadata, to_safetensors};
+use oflow_nn::store::{
+    check_kind_version, load_exact, load_problems, safetensors_metadata, to_safetensors,
+};
 
 use crate::{Normalization, PolicyError, PolicySpec};
 
@@ -25,10 +27,7 @@ use crate::{Normalization, PolicyError, PolicySpec};
 pub const FORMAT_VERSION: &str = "1";
 /// `oflow.kind` of policy checkpoints.
 pub const KIND: &str = "policy";
-/// Metadata keys.
-pub const KEY_KIND: &str = "oflow.kind";
-/// Format version key.
-pub const KEY_FORMAT_VERSION: &str = "oflow.format_version";
+pub use oflow_nn::store::{KEY_FORMAT_VERSION, KEY_KIND};
 /// Resolved config (JSON, the spec under `policy`).
 pub const KEY_CONFIG: &str = "oflow.config";
 /// Normalization statistics (JSON).
@@ -124,25 +123,8 @@ pub struct PolicyHeader {
 /// Read and check the metadata of `bytes` (the contents of `path`).
 pub fn header(path: &Path, bytes: &[u8]) -> Result<PolicyHeader, PolicyError> {
     let metadata = safetensors_metadata(bytes).map_err(|m| file_err(path, m))?;
-    let kind = metadata.get(KEY_KIND).map(String::as_str).unwrap_or("");
-    if kind != KIND {
-        return Err(file_err(
-            path,
-            format!("{KEY_KIND} is '{kind}', expected '{KIND}': this is not a policy checkpoint"),
-        ));
-    }
-    let version = metadata
-        .get(KEY_FORMAT_VERSION)
-        .map(String::as_str)
-        .unwrap_or("");
-    if version != FORMAT_VERSION {
-        return Err(file_err(
-            path,
-            format!(
-                "{KEY_FORMAT_VERSION} is '{version}', this build reads version {FORMAT_VERSION}"
-            ),
-        ));
-    }
+    check_kind_version(&metadata, KIND, FORMAT_VERSION, "a policy checkpoint")
+        .map_err(|m| file_err(path, m))?;
     let spec = spec_of(&metadata).map_err(|m| file_err(path, m))?;
     spec.validate().map_err(|e| file_err(path, e.to_string()))?;
     let normalization: Normalization = serde_json::from_str(

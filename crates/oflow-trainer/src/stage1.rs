@@ -437,6 +437,33 @@ struct Restored {
     step: u64,
 }
 
+/// Append one step's report to `metrics.jsonl`.
+pub(crate) fn append_metrics(
+    metrics: &mut std::fs::File,
+    path: &Path,
+    report: &impl Serialize,
+) -> Result<(), TrainError> {
+    writeln!(
+        metrics,
+        "{}",
+        serde_json::to_string(report).expect("report serializes")
+    )
+    .map_err(io(path))
+}
+
+/// After `completed` steps of `total`: whether to write a checkpoint (every
+/// `checkpoint_every`, at the end, and where the run is told to stop) and whether to stop.
+pub(crate) fn after_step(
+    completed: u64,
+    checkpoint_every: u64,
+    total: u64,
+    stop_after: Option<u64>,
+) -> (bool, bool) {
+    let stop = stop_after.is_some_and(|s| completed >= s);
+    let save = completed.is_multiple_of(checkpoint_every) || completed == total || stop;
+    (save, stop)
+}
+
 /// Keep only metrics lines up to `step` (a resumed run rewrites what came after).
 pub(crate) fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
     let Ok(text) = std::fs::read_to_string(path) else {
@@ -619,15 +646,10 @@ pub fn train_foresight(
             tubes_per_s: (t.batch_size * t.accumulation) as f64
                 / started.elapsed().as_secs_f64().max(1e-9),
         };
-        writeln!(
-            metrics,
-            "{}",
-            serde_json::to_string(&report).expect("report serializes")
-        )
-        .map_err(io(&metrics_path))?;
+        append_metrics(&mut metrics, &metrics_path, &report)?;
         observer(&report);
-        let stop = options.stop_after.is_some_and(|s| completed >= s);
-        if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
+        let (save, stop) = after_step(completed, t.checkpoint_every, t.steps, options.stop_after);
+        if save {
             run.save(&model, ema.as_ref(), &optim, completed)?;
             saved = Some(completed);
         }

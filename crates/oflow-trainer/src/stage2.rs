@@ -49,7 +49,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
 use crate::schedule::{Decay, LrSchedule};
-use crate::stage1::{average_and_clip, commit_checkpoint, io, read_checkpoint, truncate_metrics};
+use crate::stage1::{
+    after_step, append_metrics, average_and_clip, commit_checkpoint, io, read_checkpoint,
+    truncate_metrics,
+};
 
 /// The policy file inside a run folder.
 pub const POLICY_FILE: &str = "policy.safetensors";
@@ -836,15 +839,10 @@ pub fn train_policy(
             grad_norm,
             samples_per_s: b as f64 / step_started.elapsed().as_secs_f64().max(1e-9),
         };
-        writeln!(
-            metrics,
-            "{}",
-            serde_json::to_string(&report).expect("report serializes")
-        )
-        .map_err(io(&metrics_path))?;
+        append_metrics(&mut metrics, &metrics_path, &report)?;
         observer(&report);
-        let stop = options.stop_after.is_some_and(|s| completed >= s);
-        if completed.is_multiple_of(t.checkpoint_every) || completed == t.steps || stop {
+        let (save, stop) = after_step(completed, t.checkpoint_every, t.steps, options.stop_after);
+        if save {
             run.save(&head, &optim, completed)?;
             saved = Some(completed);
         }

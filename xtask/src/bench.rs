@@ -1,4 +1,5 @@
-//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|all>`: release-build benchmarks. Each is a `harness = false`
+//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|all> [ARGS]`:
+//! release-build benchmarks (ARGS go to the bench binary: `bench server POLICY`). Each is a `harness = false`
 //! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
 //! machine it ran on.
 
@@ -15,6 +16,7 @@ pub fn run(args: &[String]) -> Result<()> {
         "foresight" => &[("oflow-foresight", "foresight")],
         "factorization" => &[("oflow-factorization", "factorize")],
         "policy" => &[("oflow-policy", "policy")],
+        "server" => &[("oflow-server", "server")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
@@ -22,16 +24,22 @@ pub fn run(args: &[String]) -> Result<()> {
             ("oflow-foresight", "foresight"),
             ("oflow-factorization", "factorize"),
             ("oflow-policy", "policy"),
+            ("oflow-server", "server"),
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server or all"
             )
         }
     };
     for (package, bench) in targets {
         phase(&format!("bench {bench}"), || {
-            run_cmd(cargo().args(["bench", "-p", package, "--bench", bench]))
+            let mut cmd = cargo();
+            cmd.args(["bench", "-p", package, "--bench", bench]);
+            if args.len() > 1 {
+                cmd.arg("--").args(&args[1..]);
+            }
+            run_cmd(&mut cmd)
         })?;
     }
     Ok(())

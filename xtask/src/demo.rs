@@ -81,14 +81,14 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
 }
 
 /// Phases already finished in an earlier invocation are skipped.
-struct Progress {
+pub(crate) struct Progress {
     done_dir: PathBuf,
-    timings: BTreeMap<String, f64>,
+    pub(crate) timings: BTreeMap<String, f64>,
     timings_file: PathBuf,
 }
 
 impl Progress {
-    fn new(run_dir: &Path) -> Result<Self> {
+    pub(crate) fn new(run_dir: &Path) -> Result<Self> {
         let done_dir = run_dir.join(".done");
         std::fs::create_dir_all(&done_dir)?;
         let timings_file = run_dir.join("timings.json");
@@ -103,7 +103,7 @@ impl Progress {
         })
     }
 
-    fn step(&mut self, name: &str, f: impl FnOnce() -> Result<()>) -> Result<()> {
+    pub(crate) fn step(&mut self, name: &str, f: impl FnOnce() -> Result<()>) -> Result<()> {
         let marker = self.done_dir.join(name.replace(' ', "_"));
         if marker.exists() {
             eprintln!("==> {name}: done in an earlier run, skipped");
@@ -121,7 +121,7 @@ impl Progress {
 }
 
 /// Run commands two at a time; each writes stdout to its file (if any) and stderr to its log.
-fn run_parallel(jobs: Vec<(Command, Option<PathBuf>, PathBuf)>) -> Result<()> {
+pub(crate) fn run_parallel(jobs: Vec<(Command, Option<PathBuf>, PathBuf)>) -> Result<()> {
     let mut pending = jobs.into_iter();
     let mut running: Vec<(Child, String, PathBuf)> = Vec::new();
     loop {
@@ -177,7 +177,7 @@ fn run_parallel(jobs: Vec<(Command, Option<PathBuf>, PathBuf)>) -> Result<()> {
     }
 }
 
-fn read_json(path: &Path) -> Result<Value> {
+pub(crate) fn read_json(path: &Path) -> Result<Value> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
@@ -449,8 +449,12 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
 
 /// `[encoder]` of configs/demo.toml as a file of its own (what `--encoder` options take).
 fn write_encoder_file(path: &Path) -> Result<()> {
-    let config: toml::Value =
-        toml::from_str(&std::fs::read_to_string(root().join("configs/demo.toml"))?)?;
+    write_encoder_of(&root().join("configs/demo.toml"), path)
+}
+
+/// The `[encoder]` section of a stage-I config as its own file (what `encode-dataset` takes).
+pub(crate) fn write_encoder_of(config: &Path, path: &Path) -> Result<()> {
+    let config: toml::Value = toml::from_str(&std::fs::read_to_string(config)?)?;
     let mut encoder = toml::map::Map::new();
     encoder.insert("encoder".into(), config["encoder"].clone());
     std::fs::write(path, toml::to_string(&encoder)?)?;
@@ -508,12 +512,12 @@ fn task_table(v: &Value) -> Value {
     json!({"tasks": tasks, "mean": mean})
 }
 
-fn pct(v: &Value) -> String {
+pub(crate) fn pct(v: &Value) -> String {
     v.as_f64()
         .map_or("–".into(), |x| format!("{:.0}", 100.0 * x))
 }
 
-fn ci(v: &Value) -> String {
+pub(crate) fn ci(v: &Value) -> String {
     match (v[0].as_f64(), v[1].as_f64()) {
         (Some(a), Some(b)) => format!("[{:.0}, {:.0}]", 100.0 * a, 100.0 * b),
         _ => "–".into(),
@@ -744,14 +748,30 @@ pub fn smoke(args: &[String]) -> Result<()> {
     phase("build oflow (release)", || {
         run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
     })?;
-    let oflow = oflow_bin("release");
-    let dir = &o.run_dir;
+    let policy = smoke_pipeline(&oflow_bin("release"), &o.run_dir, true)?;
+    eprintln!(
+        "smoke pipeline finished in {:.1} s: {}",
+        started.elapsed().as_secs_f64(),
+        policy.display()
+    );
+    Ok(())
+}
+
+/// The tiny pipeline (stage I, plain base, oflow fine-tune, evaluation) with `oflow`, on the
+/// pixel-patch encoder and, with `dinov2`, again on the tiny DINOv2 fixture. Returns the
+/// pixel-patch oflow policy.
+pub fn smoke_pipeline(oflow: &Path, dir: &Path, dinov2: bool) -> Result<PathBuf> {
     let _ = std::fs::remove_dir_all(dir);
     std::fs::create_dir_all(dir)?;
-    for (name, stage1_config) in [
-        ("pixel-patch", "configs/tiny.toml"),
-        ("dinov2", "configs/tiny-dinov2.toml"),
-    ] {
+    let pipelines: &[(&str, &str)] = if dinov2 {
+        &[
+            ("pixel-patch", "configs/tiny.toml"),
+            ("dinov2", "configs/tiny-dinov2.toml"),
+        ]
+    } else {
+        &[("pixel-patch", "configs/tiny.toml")]
+    };
+    for &(name, stage1_config) in pipelines {
         let sub = if name == "dinov2" {
             dir.join("dinov2")
         } else {
@@ -762,7 +782,7 @@ pub fn smoke(args: &[String]) -> Result<()> {
         let policy_config = root().join("configs/tiny-policy.toml");
         phase(&format!("{name}: stage I"), || {
             run_cmd(
-                Command::new(&oflow)
+                Command::new(oflow)
                     .args(["train-foresight", "--config"])
                     .arg(root().join(stage1_config))
                     .arg("--run-dir")
@@ -773,7 +793,7 @@ pub fn smoke(args: &[String]) -> Result<()> {
             &format!("{name}: stage II (plain base, then oflow from it)"),
             || {
                 run_cmd(
-                    Command::new(&oflow)
+                    Command::new(oflow)
                         .args(["train-policy", "--variant", "plain", "--config"])
                         .arg(&policy_config)
                         .arg("--foresight")
@@ -782,7 +802,7 @@ pub fn smoke(args: &[String]) -> Result<()> {
                         .arg(sub.join("base-plain")),
                 )?;
                 run_cmd(
-                    Command::new(&oflow)
+                    Command::new(oflow)
                         .args(["train-policy", "--variant", "oflow", "--config"])
                         .arg(&policy_config)
                         .arg("--foresight")
@@ -796,7 +816,7 @@ pub fn smoke(args: &[String]) -> Result<()> {
         )?;
         phase(&format!("{name}: closed-loop evaluation"), || {
             let out = File::create(sub.join("eval.json"))?;
-            let status = Command::new(&oflow)
+            let status = Command::new(oflow)
                 .args([
                     "eval",
                     "--task",
@@ -822,10 +842,5 @@ pub fn smoke(args: &[String]) -> Result<()> {
             Ok(())
         })?;
     }
-    eprintln!(
-        "smoke pipeline finished in {:.1} s: {}",
-        started.elapsed().as_secs_f64(),
-        dir.join("policy/policy.safetensors").display()
-    );
-    Ok(())
+    Ok(dir.join("policy/policy.safetensors"))
 }

@@ -3,6 +3,7 @@
 
 mod bench;
 mod demo;
+mod metaworld;
 mod test;
 mod train;
 
@@ -29,6 +30,7 @@ fn run() -> Result<()> {
         "bench" => bench::run(rest),
         "demo" => demo::run(rest),
         "smoke" => demo::smoke(rest),
+        "metaworld" => metaworld::run(rest),
         "train-foresight" => train::foresight(rest),
         "train-policy" => train::policy(rest),
         "help" | "--help" | "-h" => {
@@ -36,9 +38,10 @@ fn run() -> Result<()> {
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
-                 bench <sim|data|encoder|foresight|factorization|policy|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 bench <sim|data|encoder|foresight|factorization|policy|server|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
                  demo [--run-dir DIR] [--robustness] [--episodes N]  the main job: data, both stages, every variant, closed-loop evaluation, report.md and results.json\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
+                 metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \
                  train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--resume]  stage II"
             );
@@ -46,7 +49,7 @@ fn run() -> Result<()> {
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, bench, demo, smoke, train-foresight or train-policy (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, bench, demo, smoke, metaworld, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }

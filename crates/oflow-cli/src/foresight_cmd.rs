@@ -122,6 +122,9 @@ pub struct TrainArgs {
     /// Continue the run in --run-dir from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Train on this LeRobot dataset instead of the config's `[data]` source.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
     /// Compute device.
     #[arg(long, default_value = "flex")]
     device: String,
@@ -291,7 +294,11 @@ fn prepare_cache(
 }
 
 pub fn train(args: TrainArgs) -> Result<()> {
-    let config = ForesightRunConfig::load(&args.config)?;
+    let mut config = ForesightRunConfig::load(&args.config)?;
+    if let Some(dataset) = &args.dataset {
+        config.data.dataset = Some(dataset.clone());
+        config.data.sim = None;
+    }
     let run_dir = args.run_dir.clone().unwrap_or_else(|| {
         let stem = args
             .config

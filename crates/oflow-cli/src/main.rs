@@ -13,6 +13,7 @@ mod foresight_cmd;
 mod latents_cmd;
 mod plot;
 mod policy_cmd;
+mod serve_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -54,6 +55,8 @@ enum Command {
     TrainPolicy(policy_cmd::TrainPolicyArgs),
     /// Closed-loop success of a policy in the simulator (95 % Wilson intervals).
     Eval(policy_cmd::EvalArgs),
+    /// Serve a policy over the openpi websocket protocol (openpi-client works unchanged).
+    Serve(serve_cmd::ServeArgs),
     /// Object-aware factorization: hierarchical K-means over patch features.
     Factorize(factorize_cmd::FactorizeCmd),
     /// Compute backends.
@@ -81,6 +84,7 @@ fn main() {
         Command::Factorize(cmd) => factorize_cmd::run(cmd),
         Command::TrainPolicy(args) => policy_cmd::train(args),
         Command::Eval(args) => policy_cmd::eval(args),
+        Command::Serve(args) => serve_cmd::run(args),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

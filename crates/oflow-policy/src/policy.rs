@@ -233,6 +233,20 @@ impl Policy {
         &self.encoder
     }
 
+    /// The image size `[height, width]` the policy needs, for encoders that take pixels as
+    /// they are (pixel-patch: the training grid times the patch side); `None` for encoders
+    /// that resize and crop any image themselves (DINOv2).
+    pub fn image_size(&self) -> Option<[usize; 2]> {
+        match &self.encoder {
+            ImageEncoder::PixelPatch(..) => {
+                let [rows, cols] = self.spec.grid;
+                let p = self.encoder.patch_size();
+                Some([rows * p, cols * p])
+            }
+            ImageEncoder::Dinov2 { .. } => None,
+        }
+    }
+
     /// Action chunks for a batch of observations. `seed` fixes the rollout and action noise,
     /// so the same inputs and seed give the same actions.
     ///

@@ -1,0 +1,344 @@
+//! `cargo xtask metaworld [--run-dir runs/metaworld] [--episodes 30] [--eval-episodes 20]
+//! [--python PY]`: the MetaWorld benchmark end to end, on a simulator and scripted experts this
+//! project did not write. Phases:
+//!
+//! 1. a Python venv with datasets/metaworld/requirements.txt (skipped with `--python`);
+//! 2. demonstrations of five tasks with MetaWorld's scripted policies (datasets/metaworld/
+//!    collect.py, LeRobot v2.1), then their latent cache;
+//! 3. stage I (configs/metaworld.toml) beside the `plain` base (configs/metaworld-policy.toml);
+//! 4. `oflow` and `no-foresight` fine-tuned from the base for the same steps;
+//! 5. closed-loop evaluation: each variant behind `oflow serve`, driven by
+//!    datasets/metaworld/eval.py through openpi-client; the scripted expert alone;
+//! 6. `DIR/report.md` and `DIR/results.json`.
+//!
+//! Every phase is cached on disk: a finished phase leaves a marker in `DIR/.done/`, trainings
+//! resume from their checkpoints, and the collector and the evaluation client continue after
+//! their last finished episode. Rerunning the command continues where it stopped.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+
+use crate::demo::{Progress, ci, pct, read_json, run_parallel, write_encoder_of};
+use crate::{cargo, oflow_bin, phase, root, run_cmd};
+
+const TASKS: [&str; 5] = [
+    "reach-v3",
+    "button-press-topdown-v3",
+    "drawer-close-v3",
+    "door-open-v3",
+    "pick-place-v3",
+];
+const VARIANTS: [&str; 2] = ["oflow", "no-foresight"];
+const FINETUNE_STEPS: &str = "1500";
+const FINETUNE_LR: &str = "1e-4";
+const EVAL_SEED: &str = "1000";
+const EXEC_HORIZON: &str = "8";
+
+struct Options {
+    run_dir: PathBuf,
+    episodes: usize,
+    eval_episodes: usize,
+    python: Option<PathBuf>,
+}
+
+fn parse(args: &[String]) -> Result<Options> {
+    let mut o = Options {
+        run_dir: root().join("runs/metaworld"),
+        episodes: 30,
+        eval_episodes: 20,
+        python: None,
+    };
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        let mut value = || {
+            it.next()
+                .cloned()
+                .ok_or_else(|| anyhow::anyhow!("{a} needs a value"))
+        };
+        match a.as_str() {
+            "--run-dir" => o.run_dir = PathBuf::from(value()?),
+            "--episodes" => o.episodes = value()?.parse().context("--episodes")?,
+            "--eval-episodes" => o.eval_episodes = value()?.parse().context("--eval-episodes")?,
+            "--python" => o.python = Some(PathBuf::from(value()?)),
+            other => bail!(
+                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --eval-episodes N, --python PY)"
+            ),
+        }
+    }
+    Ok(o)
+}
+
+/// The venv python, created on first use.
+fn python(o: &Options) -> Result<PathBuf> {
+    if let Some(p) = &o.python {
+        return Ok(p.clone());
+    }
+    let venv = o.run_dir.join("venv");
+    let py = venv.join("bin/python");
+    let ready = py.exists()
+        && Command::new(&py)
+            .args([
+                "-c",
+                "import metaworld, pyarrow, openpi_client.websocket_client_policy",
+            ])
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+    if !ready {
+        phase("python venv (datasets/metaworld/requirements.txt)", || {
+            run_cmd(Command::new("python3").args(["-m", "venv"]).arg(&venv))?;
+            run_cmd(
+                Command::new(venv.join("bin/pip"))
+                    .args(["install", "--quiet", "-r"])
+                    .arg(root().join("datasets/metaworld/requirements.txt")),
+            )
+        })?;
+    }
+    Ok(py)
+}
+
+/// Start `oflow serve --port 0` on a policy; returns the child and its port.
+fn start_server(oflow: &Path, policy: &Path, log: &Path) -> Result<(std::process::Child, String)> {
+    let mut child = Command::new(oflow)
+        .arg("serve")
+        .arg("--policy")
+        .arg(policy)
+        .args(["--port", "0"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log)?)
+        .spawn()
+        .with_context(|| format!("starting {}", oflow.display()))?;
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
+    match line
+        .trim()
+        .rsplit(':')
+        .next()
+        .filter(|p| p.parse::<u16>().is_ok())
+    {
+        Some(port) => Ok((child, port.to_string())),
+        None => {
+            let _ = child.kill();
+            bail!(
+                "oflow serve on {} printed {line:?} (see {})",
+                policy.display(),
+                log.display()
+            )
+        }
+    }
+}
+
+fn stop_server(mut child: std::process::Child) -> Result<()> {
+    run_cmd(Command::new("kill").args(["-TERM", &child.id().to_string()]))?;
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("oflow serve exited with {status} on SIGTERM");
+    }
+    Ok(())
+}
+
+fn eval_cmd(py: &Path, o: &Options, out: &Path) -> Command {
+    let mut cmd = Command::new(py);
+    cmd.arg(root().join("datasets/metaworld/eval.py"))
+        .args(["--tasks", "all", "--episodes", &o.eval_episodes.to_string()])
+        .args(["--seed", EVAL_SEED, "--exec-horizon", EXEC_HORIZON])
+        .arg("--out")
+        .arg(out)
+        .env("MUJOCO_GL", "osmesa")
+        .current_dir(root());
+    cmd
+}
+
+pub fn run(args: &[String]) -> Result<()> {
+    let o = parse(args)?;
+    let dir = &o.run_dir;
+    std::fs::create_dir_all(dir)?;
+    let py = python(&o)?;
+    phase("build oflow (release)", || {
+        run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
+    })?;
+    let oflow = oflow_bin("release");
+    let mut progress = Progress::new(dir)?;
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let stage1_config = root().join("configs/metaworld.toml");
+    let policy_config = root().join("configs/metaworld-policy.toml");
+    let stage1 = dir.join("foresight");
+    let foresight = stage1.join("foresight.safetensors");
+    let data = dir.join("data");
+    let latents = stage1.join("latents");
+    let encoder_file = dir.join("encoder.toml");
+    write_encoder_of(&stage1_config, &encoder_file)?;
+
+    progress.step("collect MetaWorld demonstrations", || {
+        run_cmd(
+            Command::new(&py)
+                .arg(root().join("datasets/metaworld/collect.py"))
+                .arg("--out")
+                .arg(&data)
+                .args(["--tasks", "all", "--episodes", &o.episodes.to_string()])
+                .env("MUJOCO_GL", "osmesa"),
+        )
+    })?;
+    progress.step("encode the demonstrations", || {
+        let _ = std::fs::remove_dir_all(&latents);
+        run_cmd(
+            Command::new(&oflow)
+                .args(["encode-dataset", "--dtype", "f16", "--dataset"])
+                .arg(&data)
+                .arg("--encoder")
+                .arg(&encoder_file)
+                .arg("--out")
+                .arg(&latents),
+        )
+    })?;
+    let base = dir.join("base-plain");
+    progress.step("stage I and the plain base", || {
+        let mut fs = Command::new(&oflow);
+        fs.args(["train-foresight", "--config"])
+            .arg(&stage1_config)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--run-dir")
+            .arg(&stage1);
+        if stage1.join("trainer_state.json").exists() {
+            fs.arg("--resume");
+        }
+        let mut plain = Command::new(&oflow);
+        plain
+            .args(["train-policy", "--variant", "plain", "--config"])
+            .arg(&policy_config)
+            .arg("--encoder")
+            .arg(&encoder_file)
+            .arg("--dataset")
+            .arg(&data)
+            .arg("--cache")
+            .arg(&latents)
+            .arg("--run-dir")
+            .arg(&base);
+        if base.join("trainer_state.json").exists() {
+            plain.arg("--resume");
+        }
+        run_parallel(vec![
+            (fs, None, logs.join("train-foresight.log")),
+            (plain, None, logs.join("train-plain-base.log")),
+        ])
+    })?;
+    progress.step("fine-tune oflow and no-foresight", || {
+        let mut jobs = Vec::new();
+        for v in VARIANTS {
+            let out = dir.join("variants").join(v);
+            let mut cmd = Command::new(&oflow);
+            cmd.args(["train-policy", "--variant", v, "--steps", FINETUNE_STEPS])
+                .args(["--lr", FINETUNE_LR, "--config"])
+                .arg(&policy_config)
+                .arg("--foresight")
+                .arg(&foresight)
+                .arg("--dataset")
+                .arg(&data)
+                .arg("--cache")
+                .arg(&latents)
+                .arg("--run-dir")
+                .arg(&out);
+            if out.join("trainer_state.json").exists() {
+                cmd.arg("--resume");
+            } else {
+                cmd.arg("--init").arg(base.join("policy.safetensors"));
+            }
+            jobs.push((cmd, None, logs.join(format!("train-{v}.log"))));
+        }
+        run_parallel(jobs)
+    })?;
+    let eval_dir = dir.join("eval");
+    std::fs::create_dir_all(&eval_dir)?;
+    progress.step("evaluate through oflow serve", || {
+        // One server and one client per variant, both variants at once (two cores).
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = VARIANTS
+                .iter()
+                .map(|v| {
+                    let (oflow, py, o, eval_dir, logs) = (&oflow, &py, &o, &eval_dir, &logs);
+                    scope.spawn(move || -> Result<()> {
+                        let policy = dir.join("variants").join(v).join("policy.safetensors");
+                        let (server, port) =
+                            start_server(oflow, &policy, &logs.join(format!("serve-{v}.log")))?;
+                        let result = run_cmd(
+                            eval_cmd(py, o, &eval_dir.join(format!("{v}.json")))
+                                .args(["--port", &port])
+                                .stderr(std::fs::File::create(logs.join(format!("eval-{v}.log")))?),
+                        );
+                        stop_server(server)?;
+                        result
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .try_for_each(|h| h.join().expect("evaluation thread panicked"))
+        })?;
+        run_cmd(
+            eval_cmd(&py, &o, &eval_dir.join("expert.json"))
+                .arg("--expert")
+                .stderr(std::fs::File::create(logs.join("eval-expert.log"))?),
+        )
+    })?;
+    report(dir, &o, &progress)
+}
+
+fn report(dir: &Path, o: &Options, progress: &Progress) -> Result<()> {
+    let eval_dir = dir.join("eval");
+    let mut results = serde_json::Map::new();
+    let mut table = String::from("| policy | ");
+    table += &TASKS.join(" | ");
+    table += " | mean [95 % CI] |\n|---|";
+    table += &"---|".repeat(TASKS.len() + 1);
+    table += "\n";
+    for name in ["oflow", "no-foresight", "expert"] {
+        let r = read_json(&eval_dir.join(format!("{name}.json")))?;
+        let label = if name == "expert" {
+            "scripted expert"
+        } else {
+            name
+        };
+        let mut row = format!("| {label} |");
+        for t in TASKS {
+            let v = &r["tasks"][t];
+            row += &format!(" {} {} |", pct(&v["success"]), ci(&v["ci95"]));
+        }
+        row += &format!(" **{}** {} |\n", pct(&r["success"]), ci(&r["ci95"]));
+        table += &row;
+        results.insert(name.to_string(), r);
+    }
+    let info = read_json(&dir.join("data/meta/info.json"))?;
+    let timings: Value = json!(progress.timings);
+    let total: f64 = progress.timings.values().sum();
+    let md = format!(
+        "# MetaWorld benchmark\n\n{} demonstrations ({} frames) of {} tasks, {} evaluation episodes per task \
+         and policy (seeds from {EVAL_SEED}, held out), chunks of 16 with {EXEC_HORIZON} actions executed per query. \
+         Success in %, 95 % Wilson intervals.\n\n{table}\nPhases (s): {}\n\nTotal: {:.1} min.\n",
+        info["total_episodes"],
+        info["total_frames"],
+        TASKS.len(),
+        o.eval_episodes,
+        serde_json::to_string(&timings)?,
+        total / 60.0
+    );
+    std::fs::write(dir.join("report.md"), &md)?;
+    std::fs::write(
+        dir.join("results.json"),
+        serde_json::to_string_pretty(&json!({
+            "demonstrations": info["total_episodes"],
+            "frames": info["total_frames"],
+            "eval_episodes_per_task": o.eval_episodes,
+            "results": results,
+            "timings_s": timings,
+        }))?,
+    )?;
+    println!("{md}");
+    Ok(())
+}

@@ -37,7 +37,15 @@ pub fn run(args: &[String]) -> Result<()> {
             let mut cmd = cargo();
             cmd.args(["bench", "-p", package, "--bench", bench]);
             if args.len() > 1 {
-                cmd.arg("--").args(&args[1..]);
+                // cargo runs benches in the package folder: paths are the workspace's.
+                cmd.arg("--").args(args[1..].iter().map(|a| {
+                    let p = crate::root().join(a);
+                    if p.exists() {
+                        p.into_os_string()
+                    } else {
+                        a.into()
+                    }
+                }));
             }
             run_cmd(&mut cmd)
         })?;

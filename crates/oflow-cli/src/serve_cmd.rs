@@ -23,10 +23,10 @@ pub struct ServeArgs {
     /// Require `Authorization: Api-Key <KEY>` from clients.
     #[arg(long, env = "OFLOW_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
-    /// Client key of the camera image (uint8 [H, W, 3]).
+    /// Client key of the camera image (uint8, height x width x 3).
     #[arg(long, default_value = "observation/image")]
     image_key: String,
-    /// Client key of the robot state (float [state_dim]).
+    /// Client key of the robot state (a float vector of the policy's state length).
     #[arg(long, default_value = "observation/state")]
     state_key: String,
     /// Client key of the instruction (str).

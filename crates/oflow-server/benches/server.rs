@@ -197,7 +197,12 @@ fn main() {
         .skip(1)
         .find(|a| !a.starts_with('-'))
         .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("runs/demo/variants/oflow/policy.safetensors"));
+        .unwrap_or_else(|| {
+            PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../../runs/demo/variants/oflow/policy.safetensors"
+            ))
+        });
     let device = burn::tensor::Device::flex();
     let policy = Policy::load(&path, &LoadOptions::default(), &device).unwrap_or_else(|e| {
         panic!(

@@ -20,7 +20,7 @@ fn section<T: serde::de::DeserializeOwned>(file: &str, key: &str) -> T {
 
 #[test]
 fn stage1_configs_parse_and_validate() {
-    for file in ["smoke.toml", "sim.toml", "paper.toml"] {
+    for file in ["smoke.toml", "sim.toml", "paper.toml", "metaworld.toml"] {
         let model: ForesightConfig = section(file, "model");
         model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
         let train: TrainSettings = section(file, "train");
@@ -51,7 +51,11 @@ fn paper_config_is_the_paper_model() {
 #[test]
 fn stage2_configs_parse_and_fit_their_variants() {
     use oflow_trainer::stage2::{PolicyTemplate, PolicyTrainSettings};
-    for file in ["tiny-policy.toml", "demo-policy.toml"] {
+    for file in [
+        "tiny-policy.toml",
+        "demo-policy.toml",
+        "metaworld-policy.toml",
+    ] {
         let policy: PolicyTemplate = section(file, "policy");
         policy
             .head

@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use anyhow::{Context, Result, bail};
+use oflow_viz::{Bar, BarChart, categorical};
 use serde_json::{Value, json};
 
 use crate::demo::{Progress, ci, pct, read_json, run_parallel, write_encoder_of};
@@ -154,8 +155,25 @@ fn eval_cmd(py: &Path, o: &Options, out: &Path) -> Command {
     cmd
 }
 
+/// MuJoCo renders through OSMesa here; without the library the collector fails deep inside
+/// PyOpenGL, so say what to install first.
+fn check_osmesa() -> Result<()> {
+    let found = Command::new("ldconfig")
+        .arg("-p")
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).contains("libOSMesa"))
+        .unwrap_or(true);
+    if !found {
+        bail!(
+            "libOSMesa is not installed: MetaWorld renders with MUJOCO_GL=osmesa (apt-get install libosmesa6)"
+        );
+    }
+    Ok(())
+}
+
 pub fn run(args: &[String]) -> Result<()> {
     let o = parse(args)?;
+    check_osmesa()?;
     let dir = &o.run_dir;
     std::fs::create_dir_all(dir)?;
     let py = python(&o)?;
@@ -314,6 +332,38 @@ fn report(dir: &Path, o: &Options, progress: &Progress) -> Result<()> {
         table += &row;
         results.insert(name.to_string(), r);
     }
+    // Success bars with their intervals, one group per task.
+    let names = ["oflow", "no-foresight", "expert"];
+    let chart = BarChart {
+        title: format!("MetaWorld success, {} episodes per task", o.eval_episodes),
+        y_label: "success (95% Wilson)".into(),
+        groups: TASKS
+            .iter()
+            .map(|t| t.trim_end_matches("-v3").to_string())
+            .collect(),
+        series: names
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v.to_string(), categorical(i + 1)))
+            .collect(),
+        bars: TASKS
+            .iter()
+            .map(|t| {
+                names
+                    .iter()
+                    .map(|v| {
+                        let r = &results.get(*v)?["tasks"][t];
+                        Some(Bar {
+                            value: r["success"].as_f64()?,
+                            interval: (r["ci95"][0].as_f64()?, r["ci95"][1].as_f64()?),
+                        })
+                    })
+                    .collect()
+            })
+            .collect(),
+    };
+    std::fs::write(dir.join("success.png"), chart.render(1000, 420).to_png()?)?;
+    table += "\n![success per task](success.png)\n";
     let info = read_json(&dir.join("data/meta/info.json"))?;
     let timings: Value = json!(progress.timings);
     let total: f64 = progress.timings.values().sum();

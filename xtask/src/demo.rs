@@ -211,16 +211,7 @@ pub fn run(args: &[String]) -> Result<()> {
                 .arg("--out")
                 .arg(&data),
         )?;
-        let _ = std::fs::remove_dir_all(&latents);
-        run_cmd(
-            Command::new(&oflow)
-                .args(["encode-dataset", "--dtype", "f16", "--dataset"])
-                .arg(&data)
-                .arg("--encoder")
-                .arg(&encoder_file)
-                .arg("--out")
-                .arg(&latents),
-        )
+        encode_dataset(&oflow, &data, &encoder_file, &latents)
     })?;
     let base = dir.join("base-plain");
     // The plain base attends to no object tokens, so it trains beside stage I (one core each).
@@ -234,18 +225,14 @@ pub fn run(args: &[String]) -> Result<()> {
             fs.arg("--resume");
         }
         let _ = std::fs::remove_dir_all(&base);
-        let mut plain = Command::new(&oflow);
-        plain
-            .args(["train-policy", "--variant", "plain", "--config"])
-            .arg(&policy_config)
-            .arg("--encoder")
-            .arg(&encoder_file)
-            .arg("--dataset")
-            .arg(&data)
-            .arg("--cache")
-            .arg(&latents)
-            .arg("--run-dir")
-            .arg(&base);
+        let plain = plain_base_cmd(
+            &oflow,
+            &policy_config,
+            &encoder_file,
+            &data,
+            &latents,
+            &base,
+        );
         run_parallel(vec![
             (fs, None, logs.join("train-foresight.log")),
             (plain, None, logs.join("train-plain-base.log")),
@@ -448,6 +435,50 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
 }
 
 /// `[encoder]` of configs/demo.toml as a file of its own (what `--encoder` options take).
+/// `oflow encode-dataset` (f16) of `data` with `encoder` into `latents`, replacing any partial
+/// cache an interrupted run left.
+pub(crate) fn encode_dataset(
+    oflow: &Path,
+    data: &Path,
+    encoder: &Path,
+    latents: &Path,
+) -> Result<()> {
+    let _ = std::fs::remove_dir_all(latents);
+    run_cmd(
+        Command::new(oflow)
+            .args(["encode-dataset", "--dtype", "f16", "--dataset"])
+            .arg(data)
+            .arg("--encoder")
+            .arg(encoder)
+            .arg("--out")
+            .arg(latents),
+    )
+}
+
+/// `oflow train-policy --variant plain`: the base needs only the latent cache (no foresight),
+/// so it trains beside stage I.
+pub(crate) fn plain_base_cmd(
+    oflow: &Path,
+    config: &Path,
+    encoder: &Path,
+    data: &Path,
+    latents: &Path,
+    out: &Path,
+) -> Command {
+    let mut cmd = Command::new(oflow);
+    cmd.args(["train-policy", "--variant", "plain", "--config"])
+        .arg(config)
+        .arg("--encoder")
+        .arg(encoder)
+        .arg("--dataset")
+        .arg(data)
+        .arg("--cache")
+        .arg(latents)
+        .arg("--run-dir")
+        .arg(out);
+    cmd
+}
+
 fn write_encoder_file(path: &Path) -> Result<()> {
     write_encoder_of(&root().join("configs/demo.toml"), path)
 }

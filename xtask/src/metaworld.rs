@@ -23,7 +23,9 @@ use anyhow::{Context, Result, bail};
 use oflow_viz::{Bar, BarChart, categorical};
 use serde_json::{Value, json};
 
-use crate::demo::{Progress, ci, pct, read_json, run_parallel, write_encoder_of};
+use crate::demo::{
+    Progress, ci, encode_dataset, pct, plain_base_cmd, read_json, run_parallel, write_encoder_of,
+};
 use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 const TASKS: [&str; 5] = [
@@ -204,16 +206,7 @@ pub fn run(args: &[String]) -> Result<()> {
         )
     })?;
     progress.step("encode the demonstrations", || {
-        let _ = std::fs::remove_dir_all(&latents);
-        run_cmd(
-            Command::new(&oflow)
-                .args(["encode-dataset", "--dtype", "f16", "--dataset"])
-                .arg(&data)
-                .arg("--encoder")
-                .arg(&encoder_file)
-                .arg("--out")
-                .arg(&latents),
-        )
+        encode_dataset(&oflow, &data, &encoder_file, &latents)
     })?;
     let base = dir.join("base-plain");
     progress.step("stage I and the plain base", || {
@@ -227,18 +220,14 @@ pub fn run(args: &[String]) -> Result<()> {
         if stage1.join("trainer_state.json").exists() {
             fs.arg("--resume");
         }
-        let mut plain = Command::new(&oflow);
-        plain
-            .args(["train-policy", "--variant", "plain", "--config"])
-            .arg(&policy_config)
-            .arg("--encoder")
-            .arg(&encoder_file)
-            .arg("--dataset")
-            .arg(&data)
-            .arg("--cache")
-            .arg(&latents)
-            .arg("--run-dir")
-            .arg(&base);
+        let mut plain = plain_base_cmd(
+            &oflow,
+            &policy_config,
+            &encoder_file,
+            &data,
+            &latents,
+            &base,
+        );
         if base.join("trainer_state.json").exists() {
             plain.arg("--resume");
         }

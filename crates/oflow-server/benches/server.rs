@@ -12,11 +12,10 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use oflow_policy::{LoadOptions, Policy};
-use oflow_server::msgpack::{self, map, str_value};
+use oflow_server::msgpack::{self, map, ndarray, str_value};
 use oflow_server::{
     Backend, Batching, InputSpec, Observation, PolicyBackend, ServerConfig, protocol,
 };
-use rmpv::Value;
 use tokio_tungstenite::tungstenite::Message;
 
 /// Answers zeros at once: what is left is the server's own overhead.
@@ -32,18 +31,6 @@ impl Backend for Null {
             batch.len()
         ])
     }
-}
-
-fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), str_value(dtype)),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-        ),
-    ])
 }
 
 fn request(spec: &InputSpec) -> Vec<u8> {

@@ -217,7 +217,7 @@ fn number(v: &Value) -> Option<f64> {
     }
 }
 
-fn ndarray(key: &str, map: &[(Value, Value)]) -> Result<NdArray, ProtocolError> {
+fn read_ndarray(key: &str, map: &[(Value, Value)]) -> Result<NdArray, ProtocolError> {
     let bad = |message: String| ProtocolError::Malformed {
         key: key.to_string(),
         message,
@@ -281,7 +281,7 @@ fn item(key: &str, v: &Value) -> Result<Item, ProtocolError> {
             Ok(t) => Item::Str(t.to_string()),
             Err(_) => Item::Other("bin"),
         },
-        Value::Map(m) if field(m, "__ndarray__").is_some() => Item::Array(ndarray(key, m)?),
+        Value::Map(m) if field(m, "__ndarray__").is_some() => Item::Array(read_ndarray(key, m)?),
         Value::Map(m) if field(m, "__npgeneric__").is_some() => match field(m, "data") {
             Some(Value::String(s)) => Item::Str(s.as_str().unwrap_or_default().to_string()),
             Some(d) => number(d).map(Item::Number).unwrap_or(Item::Other("map")),
@@ -372,19 +372,28 @@ pub fn map(entries: Vec<(&str, Value)>) -> Value {
     )
 }
 
-/// A float32 NumPy array (`<f4`, C order) with bin marker keys.
-pub fn f32_array(shape: &[usize], values: &[f32]) -> Value {
-    debug_assert_eq!(shape.iter().product::<usize>(), values.len());
-    let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+/// A NumPy array as msgpack-numpy writes it: `dtype` is NumPy's `dtype.str` (`"|u1"`,
+/// `"<f4"`), `data` the C-order little-endian bytes; the marker keys are bin.
+pub fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
     Value::Map(vec![
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), str_value("<f4")),
+        (Value::Binary(b"dtype".to_vec()), str_value(dtype)),
         (
             Value::Binary(b"shape".to_vec()),
             Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
         ),
     ])
+}
+
+/// A float32 NumPy array (`<f4`, C order) with bin marker keys.
+pub fn f32_array(shape: &[usize], values: &[f32]) -> Value {
+    debug_assert_eq!(shape.iter().product::<usize>(), values.len());
+    ndarray(
+        "<f4",
+        shape,
+        values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    )
 }
 
 /// Serialize a value.

@@ -7,9 +7,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
-use oflow_server::msgpack::{self, Item, map, str_value};
+use oflow_server::msgpack::{self, Item, map, ndarray, str_value};
 use oflow_server::{Backend, Batching, InputSpec, Observation, ServerConfig};
-use rmpv::Value;
 use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
@@ -51,18 +50,6 @@ impl Backend for Scripted {
             .map(|o| (0..H * D).map(|k| o.state[0] + k as f32).collect())
             .collect())
     }
-}
-
-fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), str_value(dtype)),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-        ),
-    ])
 }
 
 fn observation(state0: f32, prompt: &str) -> Vec<u8> {

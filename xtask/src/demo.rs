@@ -103,14 +103,27 @@ impl Progress {
         })
     }
 
+    fn marker(&self, name: &str) -> PathBuf {
+        self.done_dir.join(name.replace(' ', "_"))
+    }
+
+    /// Run a finished phase again (it continues from what it left on disk).
+    pub(crate) fn reopen(&self, name: &str) -> Result<()> {
+        match std::fs::remove_file(self.marker(name)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e.into()),
+            _ => Ok(()),
+        }
+    }
+
     pub(crate) fn step(&mut self, name: &str, f: impl FnOnce() -> Result<()>) -> Result<()> {
-        let marker = self.done_dir.join(name.replace(' ', "_"));
+        let marker = self.marker(name);
         if marker.exists() {
             eprintln!("==> {name}: done in an earlier run, skipped");
             return Ok(());
         }
         let secs = phase(name, f)?;
-        self.timings.insert(name.to_string(), secs);
+        // A phase reopened after it finished (its marker removed) adds to its earlier time.
+        *self.timings.entry(name.to_string()).or_insert(0.0) += secs;
         std::fs::write(
             &self.timings_file,
             serde_json::to_string_pretty(&self.timings)?,

@@ -1,4 +1,4 @@
-//! `cargo xtask metaworld [--run-dir runs/metaworld] [--episodes 30] [--eval-episodes 20]
+//! `cargo xtask metaworld [--run-dir runs/metaworld] [--episodes 30] [--eval-episodes 50]
 //! [--python PY]`: the MetaWorld benchmark end to end, on a simulator and scripted experts this
 //! project did not write. Phases:
 //!
@@ -52,7 +52,7 @@ fn parse(args: &[String]) -> Result<Options> {
     let mut o = Options {
         run_dir: root().join("runs/metaworld"),
         episodes: 30,
-        eval_episodes: 20,
+        eval_episodes: 50,
         python: None,
     };
     let mut it = args.iter();
@@ -263,7 +263,15 @@ pub fn run(args: &[String]) -> Result<()> {
     })?;
     let eval_dir = dir.join("eval");
     std::fs::create_dir_all(&eval_dir)?;
-    progress.step("evaluate through oflow serve", || {
+    // More episodes than an earlier run evaluated: reopen the phase; the client keeps the
+    // episodes it already has and runs only the new ones.
+    const EVAL_PHASE: &str = "evaluate through oflow serve";
+    let evaluated = eval_dir.join("episodes_per_task.txt");
+    let before = std::fs::read_to_string(&evaluated).ok();
+    if before.as_deref().map(str::trim) != Some(o.eval_episodes.to_string().as_str()) {
+        progress.reopen(EVAL_PHASE)?;
+    }
+    progress.step(EVAL_PHASE, || {
         // One server and one client per variant, both variants at once (two cores).
         std::thread::scope(|scope| {
             let handles: Vec<_> = VARIANTS
@@ -292,7 +300,9 @@ pub fn run(args: &[String]) -> Result<()> {
             eval_cmd(&py, &o, &eval_dir.join("expert.json"))
                 .arg("--expert")
                 .stderr(std::fs::File::create(logs.join("eval-expert.log"))?),
-        )
+        )?;
+        std::fs::write(&evaluated, format!("{}\n", o.eval_episodes))?;
+        Ok(())
     })?;
     report(dir, &o, &progress)
 }

@@ -4,6 +4,7 @@
 mod bench;
 mod demo;
 mod metaworld;
+mod serve;
 mod test;
 mod train;
 

@@ -15,7 +15,7 @@
 //! resume from their checkpoints, and the collector and the evaluation client continue after
 //! their last finished episode. Rerunning the command continues where it stopped.
 
-use std::io::BufRead;
+use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
@@ -26,6 +26,7 @@ use serde_json::{Value, json};
 use crate::demo::{
     Progress, ci, encode_dataset, pct, plain_base_cmd, read_json, run_parallel, write_encoder_of,
 };
+use crate::serve::Served;
 use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 const TASKS: [&str; 5] = [
@@ -102,47 +103,6 @@ fn python(o: &Options) -> Result<PathBuf> {
         })?;
     }
     Ok(py)
-}
-
-/// Start `oflow serve --port 0` on a policy; returns the child and its port.
-fn start_server(oflow: &Path, policy: &Path, log: &Path) -> Result<(std::process::Child, String)> {
-    let mut child = Command::new(oflow)
-        .arg("serve")
-        .arg("--policy")
-        .arg(policy)
-        .args(["--port", "0"])
-        .current_dir(root())
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(log)?)
-        .spawn()
-        .with_context(|| format!("starting {}", oflow.display()))?;
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
-    match line
-        .trim()
-        .rsplit(':')
-        .next()
-        .filter(|p| p.parse::<u16>().is_ok())
-    {
-        Some(port) => Ok((child, port.to_string())),
-        None => {
-            let _ = child.kill();
-            bail!(
-                "oflow serve on {} printed {line:?} (see {})",
-                policy.display(),
-                log.display()
-            )
-        }
-    }
-}
-
-fn stop_server(mut child: std::process::Child) -> Result<()> {
-    run_cmd(Command::new("kill").args(["-TERM", &child.id().to_string()]))?;
-    let status = child.wait()?;
-    if !status.success() {
-        bail!("oflow serve exited with {status} on SIGTERM");
-    }
-    Ok(())
 }
 
 fn eval_cmd(py: &Path, o: &Options, out: &Path) -> Command {
@@ -280,14 +240,15 @@ pub fn run(args: &[String]) -> Result<()> {
                     let (oflow, py, o, eval_dir, logs) = (&oflow, &py, &o, &eval_dir, &logs);
                     scope.spawn(move || -> Result<()> {
                         let policy = dir.join("variants").join(v).join("policy.safetensors");
-                        let (server, port) =
-                            start_server(oflow, &policy, &logs.join(format!("serve-{v}.log")))?;
+                        let log = logs.join(format!("serve-{v}.log"));
+                        let server = Served::start(oflow, &policy, &[], File::create(&log)?.into())
+                            .with_context(|| format!("see {}", log.display()))?;
                         let result = run_cmd(
                             eval_cmd(py, o, &eval_dir.join(format!("{v}.json")))
-                                .args(["--port", &port])
-                                .stderr(std::fs::File::create(logs.join(format!("eval-{v}.log")))?),
+                                .args(["--port", &server.port])
+                                .stderr(File::create(logs.join(format!("eval-{v}.log")))?),
                         );
-                        stop_server(server)?;
+                        server.stop()?;
                         result
                     })
                 })

@@ -11,6 +11,7 @@ use anyhow::{Result, bail};
 use std::ffi::OsStr;
 use std::process::Command;
 
+use crate::serve::Served;
 use crate::{cargo, oflow_bin, phase, run_cmd};
 
 /// A dataset written by the `oflow` binary must read in the Python stack (pyarrow + Pillow)
@@ -49,53 +50,31 @@ fn python_interop(python: &OsStr) -> Result<()> {
 /// `oflow serve` on the policy the smoke pipeline trains, driven by the real `openpi-client`
 /// (tests/python/openpi_client_check.py), then stopped with SIGTERM, which must end it cleanly.
 fn openpi_client(python: &OsStr) -> Result<()> {
-    use std::io::BufRead;
     let oflow = oflow_bin("debug");
     let dir = std::env::temp_dir().join(format!("oflow-openpi-{}", std::process::id()));
     let result = (|| {
         let policy = crate::demo::smoke_pipeline(&oflow, &dir, false)?;
-        let mut server = Command::new(&oflow)
-            .arg("serve")
-            .arg("--policy")
-            .arg(&policy)
-            .args(["--port", "0", "--api-key", "ci-key", "--max-batch", "4"])
-            .args(["--max-message-mib", "1"])
-            .stdout(std::process::Stdio::piped())
-            .spawn()?;
-        let mut line = String::new();
-        std::io::BufReader::new(server.stdout.take().expect("piped stdout"))
-            .read_line(&mut line)?;
-        let Some(port) = line
-            .trim()
-            .rsplit(':')
-            .next()
-            .filter(|p| p.parse::<u16>().is_ok())
-        else {
-            let _ = server.kill();
-            bail!("oflow serve printed {line:?}, expected 'listening on ws://HOST:PORT'");
-        };
+        let server = Served::start(
+            &oflow,
+            &policy,
+            &[
+                "--api-key",
+                "ci-key",
+                "--max-batch",
+                "4",
+                "--max-message-mib",
+                "1",
+            ],
+            std::process::Stdio::inherit(),
+        )?;
         let checked = run_cmd(
             Command::new(python)
                 .arg("tests/python/openpi_client_check.py")
-                .args([port, "ci-key", "1"]),
+                .args([server.port.as_str(), "ci-key", "1"]),
         );
-        let pid = server.id().to_string();
-        run_cmd(Command::new("kill").args(["-TERM", &pid]))?;
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
-        let status = loop {
-            if let Some(status) = server.try_wait()? {
-                break status;
-            }
-            if std::time::Instant::now() > deadline {
-                let _ = server.kill();
-                bail!("oflow serve did not stop within 20 s of SIGTERM");
-            }
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        };
+        let stopped = server.stop();
         checked?;
-        if !status.success() {
-            bail!("oflow serve exited with {status} after SIGTERM, expected a clean exit");
-        }
+        stopped?;
         eprintln!("    oflow serve stopped cleanly on SIGTERM");
         Ok(())
     })();

@@ -103,41 +103,49 @@ fn serve_batch<B: Backend>(backend: &mut B, batch: Vec<Job>, seed: u64, calls: &
     if batch.is_empty() {
         return;
     }
-    let observations: Vec<Observation> = batch.iter().map(|j| j.observation.clone()).collect();
+    // The observations go to the model as they are; only the reply ends stay behind.
+    let (observations, waiters): (Vec<Observation>, Vec<_>) = batch
+        .into_iter()
+        .map(|j| (j.observation, (j.arrived, j.reply)))
+        .unzip();
     let call_seed = seed.wrapping_add(*calls);
     *calls += 1;
     let start = Instant::now();
     let result = backend.infer(&observations, call_seed);
     let infer_ms = start.elapsed().as_secs_f64() * 1e3;
+    let n = waiters.len();
     match result {
-        Ok(chunks) if chunks.len() == batch.len() => {
-            let n = batch.len();
-            for (job, chunk) in batch.into_iter().zip(chunks) {
+        Ok(chunks) if chunks.len() == n => {
+            for ((arrived, reply), chunk) in waiters.into_iter().zip(chunks) {
                 let timing = Timing {
                     infer_ms,
-                    queue_ms: job.arrived.elapsed().as_secs_f64() * 1e3,
+                    queue_ms: arrived.elapsed().as_secs_f64() * 1e3,
                     batch: n,
                 };
-                let _ = job.reply.send(Ok((chunk, timing)));
+                let _ = reply.send(Ok((chunk, timing)));
             }
         }
         Ok(chunks) => {
             let message = format!(
-                "internal error: the model returned {} chunks for {} observations",
-                chunks.len(),
-                batch.len()
+                "internal error: the model returned {} chunks for {n} observations",
+                chunks.len()
             );
-            for job in batch {
-                let _ = job.reply.send(Err(message.clone()));
+            for (_, reply) in waiters {
+                let _ = reply.send(Err(message.clone()));
             }
         }
-        Err(message) if batch.len() == 1 => {
-            let job = batch.into_iter().next().expect("one job");
-            let _ = job.reply.send(Err(message));
+        Err(message) if n == 1 => {
+            let (_, reply) = waiters.into_iter().next().expect("one job");
+            let _ = reply.send(Err(message));
         }
         // Find whose observation failed: each request alone gets its own answer.
         Err(_) => {
-            for job in batch {
+            for (observation, (arrived, reply)) in observations.into_iter().zip(waiters) {
+                let job = Job {
+                    observation,
+                    arrived,
+                    reply,
+                };
                 serve_batch(backend, vec![job], seed, calls);
             }
         }

@@ -111,10 +111,12 @@ def main():
     again = client.infer(obs)["actions"]
     check(again.shape == (h, d), "the connection still serves after eight errors")
 
-    # Bounded message size: an oversized message closes that connection with 1009 (only it).
+    # Bounded message size: a message 8 times the limit closes that connection with 1009 (only
+    # it). The client is still sending when the server refuses; the server reads on until the
+    # client's close frame, so the client reads 1009 rather than a reset.
     big = WebsocketClientPolicy("127.0.0.1", PORT, api_key=API_KEY)
     try:
-        big.infer(dict(obs, padding=np.zeros((MAX_MIB + 1) << 20, np.uint8)))
+        big.infer(dict(obs, padding=np.zeros((8 * MAX_MIB) << 20, np.uint8)))
     except websockets.exceptions.ConnectionClosed as e:
         check(e.rcvd is not None and e.rcvd.code == 1009, f"oversized message: close {e.rcvd}")
     else:

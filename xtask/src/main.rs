@@ -28,6 +28,7 @@ fn run() -> Result<()> {
         .unwrap_or(("help", &[]));
     match task {
         "test" => test::run(rest),
+        "openpi-check" => test::openpi_check(rest),
         "bench" => bench::run(rest),
         "demo" => demo::run(rest),
         "smoke" => demo::smoke(rest),
@@ -39,6 +40,7 @@ fn run() -> Result<()> {
                 "cargo xtask <task>\n\n\
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
+                 openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
                  bench <sim|data|encoder|foresight|factorization|policy|server|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
                  demo [--run-dir DIR] [--robustness] [--episodes N]  the main job: data, both stages, every variant, closed-loop evaluation, report.md and results.json\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
@@ -50,7 +52,7 @@ fn run() -> Result<()> {
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, bench, demo, smoke, metaworld, train-foresight or train-policy (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, openpi-check, bench, demo, smoke, metaworld, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }

@@ -6,7 +6,7 @@
 //! optimized in test builds (see the workspace `Cargo.toml`), so the end-to-end tests run on an
 //! optimized build. `--wgpu` adds the feature-gated GPU-path test on a CPU wgpu adapter.
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 
 use std::ffi::OsStr;
 use std::process::Command;
@@ -48,38 +48,77 @@ fn python_interop(python: &OsStr) -> Result<()> {
 }
 
 /// `oflow serve` on the policy the smoke pipeline trains, driven by the real `openpi-client`
-/// (tests/python/openpi_client_check.py), then stopped with SIGTERM, which must end it cleanly.
-fn openpi_client(python: &OsStr) -> Result<()> {
+/// (tests/python/openpi_client_check.py), then stopped with SIGTERM, which must end it cleanly;
+/// `repeat` times, each against a fresh server, on one trained policy.
+fn openpi_client(python: &OsStr, repeat: usize) -> Result<()> {
     let oflow = oflow_bin("debug");
     let dir = std::env::temp_dir().join(format!("oflow-openpi-{}", std::process::id()));
     let result = (|| {
         let policy = crate::demo::smoke_pipeline(&oflow, &dir, false)?;
-        let server = Served::start(
-            &oflow,
-            &policy,
-            &[
-                "--api-key",
-                "ci-key",
-                "--max-batch",
-                "4",
-                "--max-message-mib",
-                "1",
-            ],
-            std::process::Stdio::inherit(),
-        )?;
-        let checked = run_cmd(
-            Command::new(python)
-                .arg("tests/python/openpi_client_check.py")
-                .args([server.port.as_str(), "ci-key", "1"]),
-        );
-        let stopped = server.stop();
-        checked?;
-        stopped?;
-        eprintln!("    oflow serve stopped cleanly on SIGTERM");
+        for round in 1..=repeat {
+            let server = Served::start(
+                &oflow,
+                &policy,
+                &[
+                    "--api-key",
+                    "ci-key",
+                    "--max-batch",
+                    "4",
+                    "--max-message-mib",
+                    "1",
+                ],
+                std::process::Stdio::inherit(),
+            )?;
+            let checked = run_cmd(
+                Command::new(python)
+                    .arg("tests/python/openpi_client_check.py")
+                    .args([server.port.as_str(), "ci-key", "1"]),
+            );
+            let stopped = server.stop();
+            checked.with_context(|| format!("round {round} of {repeat}"))?;
+            stopped.with_context(|| format!("round {round} of {repeat}"))?;
+            eprintln!("    round {round}/{repeat}: passed; oflow serve stopped cleanly on SIGTERM");
+        }
         Ok(())
     })();
     let _ = std::fs::remove_dir_all(&dir);
     result
+}
+
+/// `cargo xtask openpi-check [--repeat N] [--python PY]`: the openpi-client phase of
+/// `cargo xtask test` on its own, `N` times in a row (default 20), to show it is not flaky.
+/// The interpreter is `--python` or `OFLOW_OPENPI_PYTHON` (a venv with
+/// tests/python/requirements-openpi.txt).
+pub fn openpi_check(args: &[String]) -> Result<()> {
+    let mut repeat = 20usize;
+    let mut python = std::env::var_os("OFLOW_OPENPI_PYTHON");
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--repeat" => {
+                let v = it.next().context("--repeat needs a number")?;
+                repeat = v
+                    .parse()
+                    .ok()
+                    .filter(|n| *n > 0)
+                    .with_context(|| format!("--repeat {v}: expected a positive count"))?;
+            }
+            "--python" => python = Some(it.next().context("--python needs a path")?.into()),
+            other => bail!(
+                "unknown option '{other}' for `cargo xtask openpi-check` (expected --repeat N, --python PY)"
+            ),
+        }
+    }
+    let python = python.context(
+        "no interpreter: pass --python PY or set OFLOW_OPENPI_PYTHON to a venv with \
+         tests/python/requirements-openpi.txt installed",
+    )?;
+    run_cmd(cargo().args(["build", "-p", "oflow-cli"]))?;
+    phase(
+        &format!("openpi-client against oflow serve, {repeat} rounds"),
+        || openpi_client(&python, repeat),
+    )?;
+    Ok(())
 }
 
 pub fn run(args: &[String]) -> Result<()> {
@@ -140,7 +179,7 @@ pub fn run(args: &[String]) -> Result<()> {
         Some(python) => timings.push((
             "openpi",
             phase("openpi-client against oflow serve", || {
-                openpi_client(&python)
+                openpi_client(&python, 1)
             })?,
         )),
         None => eprintln!(

@@ -127,8 +127,13 @@ pub fn run(args: ServeArgs) -> Result<()> {
         .context("serving")
     })?;
     eprintln!(
-        "oflow serve: stopped after {} connections, {} requests, {} errors, {} unauthorized",
-        summary.connections, summary.requests, summary.errors, summary.unauthorized
+        "oflow serve: stopped after {} connections, {} requests, {} errors, {} unauthorized, \
+         {} closes cut short (the client may have seen a reset)",
+        summary.connections,
+        summary.requests,
+        summary.errors,
+        summary.unauthorized,
+        summary.cut_closes
     );
     Ok(())
 }

@@ -24,6 +24,7 @@
 //! assert_eq!(actions.to_f32(), vec![0.5, -0.5]);
 //! ```
 
+mod closing;
 mod error;
 pub mod msgpack;
 mod policy_backend;
@@ -31,6 +32,7 @@ pub mod protocol;
 mod server;
 mod worker;
 
+pub use closing::Linger;
 pub use error::{ProtocolError, ServerError};
 pub use policy_backend::PolicyBackend;
 pub use protocol::{InputSpec, KeyMap, Observation};

@@ -6,26 +6,24 @@
 use std::collections::VecDeque;
 use std::future::Future;
 use std::io;
-use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, mpsc};
-use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
-use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinSet;
 use tokio_tungstenite::WebSocketStream;
-use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tokio_tungstenite::tungstenite::protocol::frame::CloseFrame;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
-use tokio_tungstenite::tungstenite::{Error as WsError, Message, http};
+use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 
 use crate::ServerError;
+use crate::closing::{self, ClientStream, Linger, LingerEnd};
 use crate::msgpack::{self, f32_array, map};
 use crate::protocol::{self, InputSpec, KeyMap};
 use crate::worker::{self, Backend, Batching, Job, Reply};
@@ -46,6 +44,12 @@ pub struct ServerConfig {
     pub seed: u64,
     /// How long shutdown waits for requests in flight before closing connections.
     pub shutdown_grace: Duration,
+    /// After the server closes a connection (1009, 1002, 1007, 1001, or an HTTP 401/426), how
+    /// long and how many bytes it keeps reading what the client still sends, waiting for the
+    /// client's close frame or EOF before closing the socket (default 5 s, 256 MiB). Closing
+    /// earlier leaves unread bytes, and the kernel then resets the connection, which can
+    /// reach the client before our close frame does.
+    pub linger: Linger,
 }
 
 impl Default for ServerConfig {
@@ -57,6 +61,10 @@ impl Default for ServerConfig {
             batching: Batching::default(),
             seed: 0,
             shutdown_grace: Duration::from_secs(10),
+            linger: Linger {
+                time: Duration::from_secs(5),
+                bytes: 256 << 20,
+            },
         }
     }
 }
@@ -72,6 +80,9 @@ pub struct ServeSummary {
     pub errors: u64,
     /// Connections refused for a missing or wrong API key.
     pub unauthorized: u64,
+    /// Server-initiated closes whose drain ended at a bound or a read error instead of the
+    /// client's close frame or EOF: those clients may have seen a reset.
+    pub cut_closes: u64,
 }
 
 #[derive(Default)]
@@ -80,6 +91,7 @@ struct Counters {
     requests: AtomicU64,
     errors: AtomicU64,
     unauthorized: AtomicU64,
+    cut_closes: AtomicU64,
 }
 
 struct Shared {
@@ -88,6 +100,7 @@ struct Shared {
     api_key: Option<String>,
     metadata: Vec<u8>,
     ws_config: WebSocketConfig,
+    linger: Linger,
     jobs: mpsc::Sender<Job>,
     counters: Counters,
 }
@@ -133,6 +146,7 @@ where
         ws_config: WebSocketConfig::default()
             .max_message_size(Some(config.max_message_bytes))
             .max_frame_size(Some(config.max_message_bytes)),
+        linger: config.linger,
         jobs,
         counters: Counters::default(),
     });
@@ -171,6 +185,7 @@ where
         requests: shared.counters.requests.load(Ordering::Relaxed),
         errors: shared.counters.errors.load(Ordering::Relaxed),
         unauthorized: shared.counters.unauthorized.load(Ordering::Relaxed),
+        cut_closes: shared.counters.cut_closes.load(Ordering::Relaxed),
     };
     // Dropping the last sender ends the inference loop.
     drop(shared);
@@ -217,46 +232,6 @@ pub async fn shutdown_signal() {
     }
 }
 
-/// A stream that first replays bytes already read (the HTTP head), then reads the socket.
-struct Prefixed {
-    head: Vec<u8>,
-    pos: usize,
-    inner: TcpStream,
-}
-
-impl AsyncRead for Prefixed {
-    fn poll_read(
-        mut self: Pin<&mut Self>,
-        cx: &mut Context<'_>,
-        buf: &mut ReadBuf<'_>,
-    ) -> Poll<io::Result<()>> {
-        if self.pos < self.head.len() {
-            let n = buf.remaining().min(self.head.len() - self.pos);
-            let start = self.pos;
-            buf.put_slice(&self.head[start..start + n]);
-            self.pos += n;
-            return Poll::Ready(Ok(()));
-        }
-        Pin::new(&mut self.inner).poll_read(cx, buf)
-    }
-}
-
-impl AsyncWrite for Prefixed {
-    fn poll_write(
-        mut self: Pin<&mut Self>,
-        cx: &mut Context<'_>,
-        buf: &[u8],
-    ) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.inner).poll_write(cx, buf)
-    }
-    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.inner).poll_flush(cx)
-    }
-    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.inner).poll_shutdown(cx)
-    }
-}
-
 const MAX_HEAD: usize = 16 << 10;
 
 /// Read up to the end of the HTTP request head.
@@ -296,25 +271,56 @@ fn request_path(head: &[u8]) -> String {
     format!("{method} {path}")
 }
 
-async fn plain_http(stream: &mut TcpStream, head: &[u8]) {
-    let (status, body) = match request_path(head).as_str() {
-        "GET /healthz" | "HEAD /healthz" => ("200 OK", "OK\n".to_string()),
-        _ => (
-            "426 Upgrade Required",
-            "oflow serve speaks websocket (openpi protocol); GET /healthz for a health check\n"
-                .to_string(),
-        ),
-    };
+/// The value of header `name` (lowercase) in an HTTP head.
+fn header<'a>(head: &'a str, name: &str) -> Option<&'a str> {
+    head.split("\r\n").skip(1).find_map(|line| {
+        let (key, value) = line.split_once(':')?;
+        key.trim().eq_ignore_ascii_case(name).then(|| value.trim())
+    })
+}
+
+/// Write a complete plain-text HTTP response, then drain (see [`closing`]).
+async fn refuse_http(
+    stream: &mut TcpStream,
+    status: &str,
+    body: &str,
+    linger: Linger,
+) -> LingerEnd {
     let response = format!(
         "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
         body.len()
     );
     let _ = stream.write_all(response.as_bytes()).await;
-    let _ = stream.shutdown().await;
+    closing::drain_http(stream, linger).await
+}
+
+async fn plain_http(stream: &mut TcpStream, head: &[u8], linger: Linger) {
+    let (status, body) = match request_path(head).as_str() {
+        "GET /healthz" | "HEAD /healthz" => ("200 OK", "OK\n"),
+        _ => (
+            "426 Upgrade Required",
+            "oflow serve speaks websocket (openpi protocol); GET /healthz for a health check\n",
+        ),
+    };
+    refuse_http(stream, status, body, linger).await;
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// `None` when the head carries the expected key (or none is needed), else the refusal text.
+fn unauthorized(head: &[u8], expected: Option<&str>) -> Option<&'static str> {
+    let expected = expected?;
+    let text = String::from_utf8_lossy(head);
+    let sent = header(&text, "authorization").and_then(|v| v.strip_prefix("Api-Key "));
+    match sent {
+        Some(s) if constant_time_eq(s.trim().as_bytes(), expected.as_bytes()) => None,
+        Some(_) => Some("wrong API key\n"),
+        None => {
+            Some("this server needs an API key: send the header 'Authorization: Api-Key <key>'\n")
+        }
+    }
 }
 
 fn close(code: CloseCode, reason: &str) -> Message {
@@ -324,57 +330,79 @@ fn close(code: CloseCode, reason: &str) -> Message {
     }))
 }
 
+/// The close code the server answers a websocket-layer error with, if any: an oversized
+/// message (1009), a protocol violation (1002), a text frame that is not UTF-8 (1007). I/O
+/// errors and a client that already closed get none.
+fn close_for(error: &WsError) -> Option<(CloseCode, String)> {
+    match error {
+        WsError::Capacity(e) => Some((CloseCode::Size, format!("message too large: {e}"))),
+        WsError::Protocol(
+            tokio_tungstenite::tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
+        ) => None,
+        WsError::Protocol(e) => Some((CloseCode::Protocol, format!("protocol error: {e}"))),
+        WsError::Utf8(e) => Some((CloseCode::Invalid, format!("text frame is not UTF-8: {e}"))),
+        _ => None,
+    }
+}
+
+/// Send our close frame, then drain until the client's close frame (RFC 6455 §7.1.1), so it
+/// always reads the close code instead of a reset.
+async fn close_and_drain(
+    mut ws: WebSocketStream<ClientStream>,
+    code: CloseCode,
+    reason: &str,
+    shared: &Shared,
+) {
+    // A close reason is limited to 123 bytes (a control frame carries at most 125).
+    let mut reason = reason.to_string();
+    while reason.len() > 123 {
+        reason.pop();
+    }
+    let sent = tokio::time::timeout(shared.linger.time, ws.send(close(code, &reason))).await;
+    let end = match sent {
+        Ok(Ok(())) => closing::drain(ws.get_mut(), shared.linger).await,
+        _ => LingerEnd::ReadError,
+    };
+    if !matches!(end, LingerEnd::ClientClosed | LingerEnd::Eof) {
+        shared.counters.cut_closes.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
     let head = match tokio::time::timeout(Duration::from_secs(30), read_head(&mut stream)).await {
         Ok(Ok(head)) => head,
+        Ok(Err(e)) if e.kind() == io::ErrorKind::InvalidData => {
+            refuse_http(
+                &mut stream,
+                "431 Request Header Fields Too Large",
+                "the HTTP request head is over 16 KiB\n",
+                shared.linger,
+            )
+            .await;
+            return;
+        }
         _ => return,
     };
     if !is_upgrade(&head) {
-        plain_http(&mut stream, &head).await;
+        plain_http(&mut stream, &head, shared.linger).await;
         return;
     }
-    let expected_key = shared.api_key.clone();
-    let authorized = Arc::new(std::sync::atomic::AtomicBool::new(true));
-    let flag = authorized.clone();
-    let check = move |request: &Request, response: Response| -> Result<Response, ErrorResponse> {
-        let Some(key) = &expected_key else {
-            return Ok(response);
-        };
-        let sent = request
-            .headers()
-            .get(http::header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Api-Key "));
-        if sent.is_some_and(|s| constant_time_eq(s.as_bytes(), key.as_bytes())) {
-            return Ok(response);
+    // Checked here rather than in the websocket handshake, so the refusal can be followed by a
+    // drain like every other server-initiated close.
+    if let Some(message) = unauthorized(&head, shared.api_key.as_deref()) {
+        shared.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
+        let end = refuse_http(&mut stream, "401 Unauthorized", message, shared.linger).await;
+        if !matches!(end, LingerEnd::Eof) {
+            shared.counters.cut_closes.fetch_add(1, Ordering::Relaxed);
         }
-        flag.store(false, Ordering::Relaxed);
-        let message = if sent.is_some() {
-            "wrong API key"
-        } else {
-            "this server needs an API key: send the header 'Authorization: Api-Key <key>'"
+        return;
+    }
+    let stream = ClientStream::new(head, stream);
+    let mut ws =
+        match tokio_tungstenite::accept_async_with_config(stream, Some(shared.ws_config)).await {
+            Ok(ws) => ws,
+            Err(_) => return,
         };
-        Err(http::Response::builder()
-            .status(http::StatusCode::UNAUTHORIZED)
-            .body(Some(message.to_string()))
-            .expect("a valid response"))
-    };
-    let stream = Prefixed {
-        head,
-        pos: 0,
-        inner: stream,
-    };
-    let ws = tokio_tungstenite::accept_hdr_async_with_config(stream, check, Some(shared.ws_config))
-        .await;
-    let mut ws = match ws {
-        Ok(ws) => ws,
-        Err(_) => {
-            if !authorized.load(Ordering::Relaxed) {
-                shared.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
-            }
-            return;
-        }
-    };
     shared.counters.connections.fetch_add(1, Ordering::Relaxed);
     if ws
         .send(Message::Binary(shared.metadata.clone().into()))
@@ -390,29 +418,35 @@ async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch:
             None => tokio::select! {
                 m = ws.next() => match m {
                     Some(Ok(m)) => m,
-                    Some(Err(WsError::Capacity(e))) => {
-                        let _ = ws.send(close(CloseCode::Size, &format!("message too large: {e}"))).await;
+                    Some(Err(e)) => {
+                        if let Some((code, reason)) = close_for(&e) {
+                            close_and_drain(ws, code, &reason, &shared).await;
+                        }
                         return;
                     }
-                    _ => return,
+                    None => return,
                 },
                 _ = stop.changed() => {
-                    let _ = ws.send(close(CloseCode::Away, "server shutting down")).await;
+                    close_and_drain(ws, CloseCode::Away, "server shutting down", &shared).await;
                     return;
                 }
             },
         };
         let reply = match message {
-            Message::Binary(bytes) => {
-                match answer(&bytes, &shared, &mut ws, &mut pending).await {
-                    Some(reply) => reply,
-                    None => return, // the client went away while we were computing
+            Message::Binary(bytes) => match answer(&bytes, &shared, &mut ws, &mut pending).await {
+                Answer::Reply(reply) => reply,
+                Answer::ClientGone => return finish_client_close(ws, &shared).await,
+                Answer::Failed(e) => {
+                    if let Some((code, reason)) = close_for(&e) {
+                        close_and_drain(ws, code, &reason, &shared).await;
+                    }
+                    return;
                 }
-            }
+            },
             Message::Text(_) => Message::Text(
                 "oflow serve: expected a binary msgpack observation, got a text frame".into(),
             ),
-            Message::Close(_) => return,
+            Message::Close(_) => return finish_client_close(ws, &shared).await,
             _ => continue, // pings are answered by the websocket layer
         };
         if matches!(reply, Message::Text(_)) {
@@ -426,18 +460,34 @@ async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch:
     }
 }
 
-/// Check, queue and await one observation. Returns `None` when the client closed meanwhile.
+/// The client sent its close frame: send the reply the websocket layer has queued, then close
+/// the socket (the server closes TCP first, RFC 6455 §7.1.1).
+async fn finish_client_close(mut ws: WebSocketStream<ClientStream>, shared: &Shared) {
+    let _ = tokio::time::timeout(shared.linger.time, ws.close(None)).await;
+}
+
+/// What became of one observation.
+enum Answer {
+    /// The reply to send: actions, or a text error.
+    Reply(Message),
+    /// The client closed or vanished while the model worked.
+    ClientGone,
+    /// Reading the client failed while the model worked (an oversized message, say).
+    Failed(WsError),
+}
+
+/// Check, queue and await one observation, reading the client meanwhile.
 async fn answer(
     bytes: &[u8],
     shared: &Shared,
-    ws: &mut WebSocketStream<Prefixed>,
+    ws: &mut WebSocketStream<ClientStream>,
     pending: &mut VecDeque<Message>,
-) -> Option<Message> {
+) -> Answer {
     let observation = match msgpack::decode_request(bytes)
         .and_then(|items| protocol::observation(&items, &shared.spec, &shared.keys))
     {
         Ok(o) => o,
-        Err(e) => return Some(Message::Text(e.to_string().into())),
+        Err(e) => return Answer::Reply(Message::Text(e.to_string().into())),
     };
     let (reply_tx, mut reply_rx) = oneshot::channel::<Reply>();
     let job = Job {
@@ -446,7 +496,7 @@ async fn answer(
         reply: reply_tx,
     };
     if shared.jobs.send(job).is_err() {
-        return Some(Message::Text(
+        return Answer::Reply(Message::Text(
             "oflow serve: the inference thread has stopped".into(),
         ));
     }
@@ -455,13 +505,14 @@ async fn answer(
         tokio::select! {
             r = &mut reply_rx => break r,
             m = ws.next() => match m {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return None,
+                Some(Ok(Message::Close(_))) | None => return Answer::ClientGone,
+                Some(Err(e)) => return Answer::Failed(e),
                 Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
                 Some(Ok(other)) => pending.push_back(other),
             },
         }
     };
-    Some(match reply {
+    Answer::Reply(match reply {
         Ok(Ok((actions, timing))) => {
             let (h, d) = (shared.spec.action_horizon, shared.spec.action_dim);
             let value = map(vec![

@@ -787,3 +787,84 @@ fn factorize_viz_draws_one_panel_per_k() {
         (4 + 6 * (224 + 4), 4 + 224 + 14 + 4)
     );
 }
+
+/// `oflow probe` on what `oflow sim collect` and `encode-dataset` write: one entry per task with
+/// the task's quantities (reach: gripper and goal, no object; handover: no goal; 10 episodes so
+/// that the validation and test splits hold two goals each), and a dataset
+/// without `observation.environment_state` refused by name.
+#[test]
+fn probe_reads_the_simulators_environment_state_and_refuses_data_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let cache = dir.path().join("cache");
+    let (data_s, cache_s) = (data.to_str().unwrap(), cache.to_str().unwrap());
+    ok_json(&[
+        "sim",
+        "collect",
+        "--task",
+        "reach,handover",
+        "--episodes",
+        "10",
+        "--seed",
+        "40",
+        "--out",
+        data_s,
+        "--json",
+    ]);
+    let out = oflow(&[
+        "encode-dataset",
+        "--dataset",
+        data_s,
+        "--encoder",
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs/encoders/pixel-patch.toml")
+            .to_str()
+            .unwrap(),
+        "--out",
+        cache_s,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = ok_json(&["probe", "--dataset", data_s, "--cache", cache_s, "--json"]);
+    let tasks = report["tasks"].as_array().unwrap();
+    let names = |t: &Value, key: &str| -> Vec<String> {
+        t[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|q| {
+                q.get("quantity")
+                    .unwrap_or(&q[0])
+                    .as_str()
+                    .unwrap()
+                    .to_string()
+            })
+            .collect()
+    };
+    assert_eq!(tasks[0]["task"], "reach");
+    assert_eq!(names(&tasks[0], "quantities"), ["gripper", "goal"]);
+    assert_eq!(names(&tasks[0], "skipped"), ["object"]);
+    assert_eq!(tasks[1]["task"], "handover");
+    assert_eq!(names(&tasks[1], "quantities"), ["gripper", "object"]);
+    assert_eq!(names(&tasks[1], "skipped"), ["goal"]);
+    for q in tasks
+        .iter()
+        .flat_map(|t| t["quantities"].as_array().unwrap())
+    {
+        assert!(q["test_r2"].as_f64().unwrap().is_finite(), "{q}");
+    }
+
+    // The LeRobot v2.1 fixture records no environment state.
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/lerobot/v2.1");
+    let line = err_line(&[
+        "probe",
+        "--dataset",
+        fixture.to_str().unwrap(),
+        "--cache",
+        cache_s,
+    ]);
+    assert!(line.contains("observation.environment_state"), "{line}");
+}

@@ -13,6 +13,7 @@ mod foresight_cmd;
 mod latents_cmd;
 mod plot;
 mod policy_cmd;
+mod probe_cmd;
 mod serve_cmd;
 mod sim_cmd;
 
@@ -42,6 +43,9 @@ enum Command {
     Encoder(encoder_cmd::EncoderCommand),
     /// Encode every frame of a dataset into a latent cache (what stage I and II train on).
     EncodeDataset(latents_cmd::EncodeDatasetArgs),
+    /// Linear probe of a latent cache: R² of ridge regression to the privileged scene state
+    /// (per task and quantity, λ on validation episodes, R² on test episodes).
+    Probe(probe_cmd::ProbeArgs),
     /// Latent caches made by `encode-dataset`.
     #[command(subcommand)]
     Cache(latents_cmd::CacheCommand),
@@ -79,6 +83,7 @@ fn main() {
         Command::Encoder(cmd) => encoder_cmd::run(cmd),
         Command::EncodeDataset(args) => latents_cmd::encode(args),
         Command::Cache(cmd) => latents_cmd::run(cmd),
+        Command::Probe(args) => probe_cmd::run(args),
         Command::TrainForesight(args) => foresight_cmd::train(args),
         Command::Foresight(cmd) => foresight_cmd::run(cmd),
         Command::Factorize(cmd) => factorize_cmd::run(cmd),

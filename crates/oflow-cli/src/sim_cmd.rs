@@ -6,8 +6,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
 use oflow_sim::{
-    ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, Env, EnvConfig, Expert, Perturbation, PerturbationKind,
-    STATE_NAMES, Task,
+    ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, ENV_STATE_NAMES, Env, EnvConfig, Expert, Perturbation,
+    PerturbationKind, STATE_NAMES, Task,
 };
 use serde_json::json;
 
@@ -159,6 +159,7 @@ fn record_episode(config: &EnvConfig) -> Result<(bool, String, Vec<FrameRecord>)
             images: vec![obs.image.rgb],
             state: obs.state.to_vec(),
             action: action.to_vec(),
+            environment_state: env.environment_state().to_vec(),
         });
         env.step(action)?;
     }
@@ -200,6 +201,7 @@ pub fn collect_dataset(
         }],
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+        environment_state_names: ENV_STATE_NAMES.iter().map(|s| s.to_string()).collect(),
     };
     let mut writer = DatasetWriter::create(out, spec, overwrite)
         .with_context(|| format!("creating dataset {}", out.display()))?;
@@ -239,6 +241,7 @@ pub fn collect_dataset(
         "control_hz": CONTROL_HZ,
         "state_names": STATE_NAMES,
         "action_names": ACTION_NAMES,
+        "environment_state_names": ENV_STATE_NAMES,
         "episodes": provenance,
         "skipped_failed_expert_runs": skipped,
     });

@@ -24,6 +24,7 @@ fn main() {
                 images: vec![rgb],
                 state: vec![f as f32; 6],
                 action: vec![0.5; 3],
+                environment_state: vec![],
             }
         })
         .collect();
@@ -39,6 +40,7 @@ fn main() {
         }],
         state_names: (0..6).map(|i| format!("s{i}")).collect(),
         action_names: (0..3).map(|i| format!("a{i}")).collect(),
+        environment_state_names: vec![],
     };
     let start = Instant::now();
     let mut writer = DatasetWriter::create(&out, spec, false).unwrap();

@@ -121,6 +121,7 @@ mod tests {
             }],
             state_names: vec!["x".into()],
             action_names: vec!["dx".into()],
+            environment_state_names: vec![],
         };
         let mut writer = DatasetWriter::create(dir, spec, true).unwrap();
         let frames: Vec<FrameRecord> = (0..3)
@@ -128,6 +129,7 @@ mod tests {
                 images: vec![vec![value; 12]],
                 state: vec![0.0],
                 action: vec![0.0],
+                environment_state: vec![],
             })
             .collect();
         writer.add_episode("reach", &frames).unwrap();

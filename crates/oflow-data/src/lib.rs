@@ -32,6 +32,7 @@
 //!     cameras: vec![CameraSpec { name: "top".into(), height: 4, width: 4 }],
 //!     state_names: vec!["x".into(), "y".into()],
 //!     action_names: vec!["dx".into()],
+//!     environment_state_names: vec![],
 //! };
 //! let mut writer = DatasetWriter::create(&out, spec, false).unwrap();
 //! let frames: Vec<FrameRecord> = (0..3)
@@ -39,6 +40,7 @@
 //!         images: vec![vec![f as u8; 4 * 4 * 3]],
 //!         state: vec![f as f32, 1.0],
 //!         action: vec![0.5],
+//!         environment_state: vec![],
 //!     })
 //!     .collect();
 //! writer.add_episode("reach the red marker", &frames).unwrap();
@@ -73,6 +75,8 @@ pub use writer::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
 
 /// Feature key of the state vector.
 pub const STATE_KEY: &str = "observation.state";
+/// Feature key of the privileged scene state (LeRobot's name), when a dataset records one.
+pub const ENV_STATE_KEY: &str = "observation.environment_state";
 /// Feature key of the action vector.
 pub const ACTION_KEY: &str = "action";
 /// Prefix of camera feature keys.

@@ -22,7 +22,7 @@ use serde_json::{Value, json};
 use crate::error::DataError;
 use crate::image::encode_png;
 use crate::stats::StatsAccumulator;
-use crate::{ACTION_KEY, IMAGE_PREFIX, STATE_KEY};
+use crate::{ACTION_KEY, ENV_STATE_KEY, IMAGE_PREFIX, STATE_KEY};
 
 /// Episodes per `chunk-XXX` folder (LeRobot's default).
 const CHUNKS_SIZE: usize = 1000;
@@ -52,6 +52,9 @@ pub struct DatasetSpec {
     pub state_names: Vec<String>,
     /// Names of the action dimensions.
     pub action_names: Vec<String>,
+    /// Names of the privileged scene-state dimensions (`observation.environment_state`, as
+    /// LeRobot calls it); empty: the dataset has no such column.
+    pub environment_state_names: Vec<String>,
 }
 
 /// One frame to write: raw RGB8 images (one per camera), state and action.
@@ -63,6 +66,9 @@ pub struct FrameRecord {
     pub state: Vec<f32>,
     /// Action taken at this frame.
     pub action: Vec<f32>,
+    /// Privileged scene state, [`DatasetSpec::environment_state_names`] long (empty when the
+    /// dataset has none).
+    pub environment_state: Vec<f32>,
 }
 
 /// Builds a v2.1 dataset episode by episode.
@@ -156,13 +162,23 @@ impl DatasetWriter {
                 self.spec.action_names.len()
             )));
         }
+        if frame.environment_state.len() != self.spec.environment_state_names.len() {
+            return Err(bad(format!(
+                "'{ENV_STATE_KEY}' has {} values, expected {}",
+                frame.environment_state.len(),
+                self.spec.environment_state_names.len()
+            )));
+        }
         if let Some(v) = frame
             .state
             .iter()
             .chain(&frame.action)
+            .chain(&frame.environment_state)
             .find(|v| !v.is_finite())
         {
-            return Err(bad(format!("non-finite value {v} in state or action")));
+            return Err(bad(format!(
+                "non-finite value {v} in state, action or environment state"
+            )));
         }
         Ok(())
     }
@@ -254,7 +270,15 @@ impl DatasetWriter {
                 self.spec.action_names.len(),
                 |f: &FrameRecord| &f.action,
             ),
+            (
+                ENV_STATE_KEY,
+                self.spec.environment_state_names.len(),
+                |f: &FrameRecord| &f.environment_state,
+            ),
         ] {
+            if dim == 0 && key == ENV_STATE_KEY {
+                continue;
+            }
             let values: Vec<f32> = frames.iter().flat_map(|f| get(f).iter().copied()).collect();
             let mut acc = StatsAccumulator::new(dim);
             acc.push_rows(&values);
@@ -366,6 +390,12 @@ impl DatasetWriter {
             ACTION_KEY.into(),
             json!({"dtype": "float32", "shape": [s.action_names.len()], "names": s.action_names}),
         );
+        if !s.environment_state_names.is_empty() {
+            features.insert(
+                ENV_STATE_KEY.into(),
+                json!({"dtype": "float32", "shape": [s.environment_state_names.len()], "names": s.environment_state_names}),
+            );
+        }
         features.insert(
             "timestamp".into(),
             json!({"dtype": "float32", "shape": [1], "names": null}),

@@ -27,10 +27,11 @@
 //!     cameras: vec![CameraSpec { name: "top".into(), height: 28, width: 28 }],
 //!     state_names: vec!["x".into()],
 //!     action_names: vec!["dx".into()],
+//!     environment_state_names: vec![],
 //! };
 //! let mut writer = DatasetWriter::create(&dir.path().join("data"), spec, false).unwrap();
 //! let frames: Vec<FrameRecord> = (0..5)
-//!     .map(|f| FrameRecord { images: vec![vec![40 * f as u8; 28 * 28 * 3]], state: vec![0.0], action: vec![0.0] })
+//!     .map(|f| FrameRecord { images: vec![vec![40 * f as u8; 28 * 28 * 3]], state: vec![0.0], action: vec![0.0], environment_state: vec![] })
 //!     .collect();
 //! writer.add_episode("reach", &frames).unwrap();
 //! writer.finish().unwrap();

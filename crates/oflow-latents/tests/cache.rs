@@ -22,6 +22,7 @@ fn write_dataset(dir: &Path, side: u32, episodes: usize, shift: usize) -> LeRobo
         }],
         state_names: vec!["x".into()],
         action_names: vec!["dx".into()],
+        environment_state_names: vec![],
     };
     let mut writer = DatasetWriter::create(dir, spec, true).unwrap();
     for e in 0..episodes {
@@ -39,6 +40,7 @@ fn write_dataset(dir: &Path, side: u32, episodes: usize, shift: usize) -> LeRobo
                     images: vec![rgb],
                     state: vec![f as f32],
                     action: vec![0.1],
+                    environment_state: vec![],
                 }
             })
             .collect();

@@ -10,7 +10,7 @@ use crate::physics::Physics;
 use crate::render::{Frame, Image, render};
 use crate::scene::{ObjectState, Privileged, SceneSpec, dist, perturb_layout, sample_scene};
 use crate::task::Task;
-use crate::{DEFAULT_IMAGE_SIZE, STATE_DIM};
+use crate::{DEFAULT_IMAGE_SIZE, ENV_STATE_DIM, STATE_DIM};
 
 /// Simulator errors.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -289,6 +289,34 @@ impl Env {
             belt_speed: self.scene.belt.map(|b| b.speed),
             step: self.step,
         }
+    }
+
+    /// The privileged scene state as one vector in [`crate::ENV_STATE_NAMES`] order, the
+    /// same length for every task (recorded as `observation.environment_state`).
+    pub fn environment_state(&self) -> [f32; ENV_STATE_DIM] {
+        let p = self.privileged();
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        let object = p.target_object.map(|i| p.objects[i]).filter(|o| !o.removed);
+        let [ox, oy] = object.map_or([0.0; 2], |o| o.pos);
+        let [ovx, ovy] = object.map_or([0.0; 2], |o| o.vel);
+        let [gx, gy] = p.goal.unwrap_or([0.0; 2]);
+        [
+            p.gripper_pos[0],
+            p.gripper_pos[1],
+            p.gripper_vel[0],
+            p.gripper_vel[1],
+            p.opening,
+            flag(p.held.is_some() && p.held == p.target_object),
+            ox,
+            oy,
+            ovx,
+            ovy,
+            flag(object.is_some()),
+            gx,
+            gy,
+            flag(p.goal.is_some()),
+            p.belt_speed.unwrap_or(0.0),
+        ]
     }
 
     /// Apply one action (clamped to [-1, 1]) for one control step.

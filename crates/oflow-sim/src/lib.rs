@@ -65,6 +65,32 @@ pub const STATE_DIM: usize = 6;
 pub const ACTION_DIM: usize = 3;
 /// Names of the state dimensions, in order.
 pub const STATE_NAMES: [&str; STATE_DIM] = ["x", "y", "vx", "vy", "opening", "holding"];
+/// Length of the privileged environment-state vector ([`Env::environment_state`]).
+pub const ENV_STATE_DIM: usize = 15;
+/// Names of the environment-state dimensions, in order (LeRobot's
+/// `observation.environment_state`): the gripper (position, velocity, opening, whether it holds
+/// the instructed object), the instructed object (position, velocity, whether the task has one
+/// still on the table), the goal (reach marker, push or conveyor zone, pick-place bin center;
+/// whether the task has one) and the belt speed along x (0 off the conveyor task). Absent
+/// quantities are 0 with their flag 0. A diagnostic for a policy's ceiling and for probing
+/// encoders: a camera policy never reads it.
+pub const ENV_STATE_NAMES: [&str; ENV_STATE_DIM] = [
+    "gripper_x",
+    "gripper_y",
+    "gripper_vx",
+    "gripper_vy",
+    "gripper_opening",
+    "holding_object",
+    "object_x",
+    "object_y",
+    "object_vx",
+    "object_vy",
+    "object_present",
+    "goal_x",
+    "goal_y",
+    "goal_present",
+    "belt_speed",
+];
 /// Names of the action dimensions, in order.
 pub const ACTION_NAMES: [&str; ACTION_DIM] = ["dx", "dy", "grip"];
 /// Default rendered image side (an 8×8 grid of 14-pixel patches).

@@ -133,3 +133,49 @@ fn conveyor_speed_and_direction_vary_and_the_block_rides_the_belt() {
     }
     assert!(speeds.iter().any(|s| *s > 0.0) && speeds.iter().any(|s| *s < 0.0));
 }
+
+/// The environment state agrees with the privileged view and the state vector, per task: the
+/// gripper entries equal the state's, the goal is present exactly where the task has one, the
+/// instructed object while it is on the table, and the belt speed only on the conveyor.
+#[test]
+fn environment_state_names_the_scene_in_its_documented_order() {
+    use oflow_sim::{ENV_STATE_DIM, ENV_STATE_NAMES};
+    assert_eq!(ENV_STATE_NAMES.len(), ENV_STATE_DIM);
+    let at = |name: &str| ENV_STATE_NAMES.iter().position(|n| *n == name).unwrap();
+    for task in Task::ALL {
+        let config = EnvConfig::new(task, 3);
+        let mut env = Env::new(config.clone()).unwrap();
+        let mut expert = Expert::new(&config);
+        let mut held_steps = 0;
+        while !env.done() {
+            let e = env.environment_state();
+            let s = env.state();
+            let p = env.privileged();
+            assert_eq!(&e[..5], &s[..5], "{task}: gripper entries");
+            assert_eq!(e[at("goal_present")], f32::from(p.goal.is_some()));
+            if let Some(g) = p.goal {
+                assert_eq!([e[at("goal_x")], e[at("goal_y")]], g, "{task}: goal");
+            }
+            match p.target_object.map(|i| p.objects[i]) {
+                Some(o) if !o.removed => {
+                    assert_eq!([e[at("object_x")], e[at("object_y")]], o.pos, "{task}");
+                    assert_eq!(e[at("object_present")], 1.0);
+                }
+                _ => assert_eq!(e[at("object_present")], 0.0, "{task}"),
+            }
+            held_steps += (e[at("holding_object")] == 1.0) as usize;
+            assert_eq!(e[at("belt_speed")] != 0.0, task == Task::ConveyorPick);
+            let action = expert.act(&env);
+            env.step(action).unwrap();
+        }
+        let expected_goal = task != Task::Handover;
+        assert_eq!(
+            env.environment_state()[at("goal_present")] == 1.0,
+            expected_goal,
+            "{task}"
+        );
+        // Every task but reach and push has the expert hold the instructed object at some point.
+        let grasps = matches!(task, Task::PickPlace | Task::ConveyorPick | Task::Handover);
+        assert_eq!(held_steps > 0, grasps, "{task}: {held_steps} steps holding");
+    }
+}

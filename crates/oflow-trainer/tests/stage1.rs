@@ -23,6 +23,7 @@ fn cache(dir: &Path, length: usize) -> LatentCache {
         }],
         state_names: vec!["x".into()],
         action_names: vec!["dx".into()],
+        environment_state_names: vec![],
     };
     let data = dir.join("data");
     let mut writer = DatasetWriter::create(&data, spec, false).unwrap();
@@ -40,6 +41,7 @@ fn cache(dir: &Path, length: usize) -> LatentCache {
                     images: vec![rgb],
                     state: vec![f as f32],
                     action: vec![1.0],
+                    environment_state: vec![],
                 }
             })
             .collect();

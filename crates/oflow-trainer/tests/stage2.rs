@@ -59,6 +59,7 @@ fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::
         }],
         state_names: vec!["x".into(), "v".into()],
         action_names: vec!["dx".into(), "grip".into()],
+        environment_state_names: vec![],
     };
     let data = dir.join("data");
     if !data.exists() {
@@ -69,6 +70,7 @@ fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::
                     images: vec![frame(f, e)],
                     state: vec![f as f32, 1.0],
                     action: vec![0.5 + 0.1 * e as f32, (f % 2) as f32],
+                    environment_state: vec![],
                 })
                 .collect();
             writer

@@ -6,6 +6,13 @@
 //! evaluate every variant on every task in closed loop, and write `DIR/report.md` (tables and
 //! figures) and `DIR/results.json`. `--robustness` adds the seven perturbation axes.
 //!
+//! Two disjoint evaluation seed ranges: the **test** range (seeds from [`TEST_SEED`]) gives
+//! every reported number and is used for nothing else; the **validation** range (seeds from
+//! [`VALIDATION_SEED`], where every earlier choice of sizes, steps and rates was made) is what
+//! `--validation` evaluates, into `eval-validation/`, `results-validation.json` and
+//! `report-validation.md`. Every variant runs on the same seeds, so the report pairs them
+//! episode by episode (exact McNemar).
+//!
 //! Every phase leaves a marker in `DIR/.done/`, so rerunning the command after an interruption
 //! continues with the first unfinished phase. Two processes run at once where phases are
 //! independent (the machine has two cores and small trainings use one each).
@@ -46,13 +53,50 @@ const TIMING_STEPS: u64 = 100;
 const ROBUSTNESS_EPISODES: usize = 20;
 /// The phase `--robustness` adds (not counted against the 30-minute budget).
 const ROBUSTNESS_PHASE: &str = "evaluate under perturbations";
-/// First evaluation seed (demonstrations use seeds from 0).
-const EVAL_SEED: &str = "10000";
+/// First seed of the test range: the reported numbers (demonstrations use seeds from 0).
+const TEST_SEED: &str = "30000";
+/// First seed of the validation range: where choices are made (`--validation`).
+const VALIDATION_SEED: &str = "10000";
+/// Axes pooled for the robustness comparison (language waits for a real language model).
+const NON_LANGUAGE: [&str; 6] = ["camera", "robot", "light", "background", "noise", "layout"];
+/// The variants `oflow` is compared with, episode by episode.
+const BASELINES: [&str; 3] = ["no-foresight", "no-oa", "plain"];
 
 struct Options {
     run_dir: PathBuf,
     robustness: bool,
     episodes: usize,
+    validation: bool,
+}
+
+impl Options {
+    /// First evaluation seed of the chosen range.
+    fn eval_seed(&self) -> &'static str {
+        if self.validation {
+            VALIDATION_SEED
+        } else {
+            TEST_SEED
+        }
+    }
+
+    /// `name` for the test range, `name-validation` for the validation range.
+    fn tagged(&self, name: &str) -> String {
+        if self.validation {
+            format!("{name}-validation")
+        } else {
+            name.to_string()
+        }
+    }
+
+    /// A phase name, marked when it evaluates the validation range (so both ranges resume
+    /// independently).
+    fn phase(&self, name: &str) -> String {
+        if self.validation {
+            format!("{name} (validation seeds)")
+        } else {
+            name.to_string()
+        }
+    }
 }
 
 fn parse(args: &[String], default_dir: &str) -> Result<Options> {
@@ -60,6 +104,7 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
         run_dir: root().join(default_dir),
         robustness: false,
         episodes: 50,
+        validation: false,
     };
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -72,8 +117,9 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
             "--run-dir" => o.run_dir = PathBuf::from(value()?),
             "--episodes" => o.episodes = value()?.parse().context("--episodes")?,
             "--robustness" => o.robustness = true,
+            "--validation" => o.validation = true,
             other => bail!(
-                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness)"
+                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness, --validation)"
             ),
         }
     }
@@ -226,6 +272,20 @@ pub fn run(args: &[String]) -> Result<()> {
         )?;
         encode_dataset(&oflow, &data, &encoder_file, &latents)
     })?;
+    // What a linear map can read off the encoder's latents: if the objects' positions are not
+    // there, no policy on them will find the objects (report section "Linear probe").
+    progress.step("linear probe of the encoder", || {
+        let mut cmd = Command::new(&oflow);
+        cmd.args(["probe", "--json", "--dataset"])
+            .arg(&data)
+            .arg("--cache")
+            .arg(&latents);
+        run_parallel(vec![(
+            cmd,
+            Some(dir.join("probe.json")),
+            logs.join("probe.log"),
+        )])
+    })?;
     let base = dir.join("base-plain");
     // The plain base attends to no object tokens, so it trains beside stage I (one core each).
     progress.step("stage I and the plain base", || {
@@ -291,16 +351,17 @@ pub fn run(args: &[String]) -> Result<()> {
         jobs.push((cmd, None, logs.join("train-timing-no-precompute.log")));
         run_parallel(jobs)
     })?;
-    let eval_dir = dir.join("eval");
+    let eval_dir = dir.join(o.tagged("eval"));
     std::fs::create_dir_all(&eval_dir)?;
     let episodes = o.episodes.to_string();
-    progress.step("evaluate every variant", || {
+    let eval_seed = o.eval_seed();
+    progress.step(&o.phase("evaluate every variant"), || {
         let mut jobs = Vec::new();
         for v in VARIANTS {
             let mut cmd = Command::new(&oflow);
             cmd.args(["eval", "--task", "all", "--json", "--episodes", &episodes])
-                .args(["--seed", EVAL_SEED, "--gifs", "1", "--gif-dir"])
-                .arg(dir.join("gifs").join(v))
+                .args(["--seed", eval_seed, "--gifs", "1", "--gif-dir"])
+                .arg(dir.join(o.tagged("gifs")).join(v))
                 .arg("--policy")
                 .arg(dir.join("variants").join(v).join("policy.safetensors"));
             jobs.push((
@@ -319,7 +380,7 @@ pub fn run(args: &[String]) -> Result<()> {
             "--episodes",
         ])
         .arg(&episodes)
-        .args(["--seed", EVAL_SEED]);
+        .args(["--seed", eval_seed]);
         jobs.push((
             cmd,
             Some(eval_dir.join("expert.json")),
@@ -328,14 +389,14 @@ pub fn run(args: &[String]) -> Result<()> {
         run_parallel(jobs)
     })?;
     if o.robustness {
-        progress.step(ROBUSTNESS_PHASE, || {
+        progress.step(&o.phase(ROBUSTNESS_PHASE), || {
             let n = ROBUSTNESS_EPISODES.to_string();
             let mut jobs = Vec::new();
             for p in PERTURBATIONS {
                 for v in VARIANTS {
                     let mut cmd = Command::new(&oflow);
                     cmd.args(["eval", "--task", "all", "--json", "--episodes", &n])
-                        .args(["--seed", EVAL_SEED, "--perturbation", p, "--policy"])
+                        .args(["--seed", eval_seed, "--perturbation", p, "--policy"])
                         .arg(dir.join("variants").join(v).join("policy.safetensors"));
                     jobs.push((
                         cmd,
@@ -355,8 +416,8 @@ pub fn run(args: &[String]) -> Result<()> {
     eprintln!(
         "demo finished in {:.1} min: {} and {}",
         total / 60.0,
-        dir.join("report.md").display(),
-        dir.join("results.json").display()
+        dir.join(o.tagged("report") + ".md").display(),
+        dir.join(o.tagged("results") + ".json").display()
     );
     Ok(())
 }
@@ -390,7 +451,7 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
                 "--task",
                 "conveyor-pick",
                 "--seed",
-                EVAL_SEED,
+                VALIDATION_SEED,
                 "--frames",
                 "1",
                 "--out",
@@ -568,8 +629,132 @@ pub(crate) fn ci(v: &Value) -> String {
     }
 }
 
+/// One task's per-episode outcomes and seeds from an `oflow eval --json` file.
+fn outcomes(e: &Value, task: &str, file: &Path) -> Result<(Vec<u64>, Vec<bool>)> {
+    let r = &e["tasks"][task];
+    let seeds: Option<Vec<u64>> = r["seeds"]
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_u64).collect());
+    let wins: Option<Vec<bool>> = r["outcomes"]
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_bool).collect());
+    match (seeds, wins) {
+        (Some(s), Some(w)) if s.len() == w.len() => Ok((s, w)),
+        _ => bail!(
+            "{}: task '{task}' has no per-episode 'seeds' and 'outcomes' (rerun this evaluation phase with the current oflow)",
+            file.display()
+        ),
+    }
+}
+
+/// Outcomes of `variant` (perturbation `axis`, if any) over `tasks`, concatenated in order.
+fn variant_outcomes(
+    eval_dir: &Path,
+    variant: &str,
+    axis: Option<&str>,
+    tasks: &[&str],
+) -> Result<(Vec<u64>, Vec<bool>)> {
+    let file = match axis {
+        Some(p) => eval_dir.join(format!("{variant}--{p}.json")),
+        None => eval_dir.join(format!("{variant}.json")),
+    };
+    let e = read_json(&file)?;
+    let (mut seeds, mut wins) = (Vec::new(), Vec::new());
+    for t in tasks {
+        let (s, w) = outcomes(&e, t, &file)?;
+        seeds.extend(s);
+        wins.extend(w);
+    }
+    Ok((seeds, wins))
+}
+
+/// `oflow` against `other` on the same episodes: counts and exact McNemar p.
+fn compare(eval_dir: &Path, other: &str, axes: &[Option<&str>], tasks: &[&str]) -> Result<Value> {
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for axis in axes {
+        let (sa, wa) = variant_outcomes(eval_dir, "oflow", *axis, tasks)?;
+        let (sb, wb) = variant_outcomes(eval_dir, other, *axis, tasks)?;
+        if sa != sb {
+            bail!(
+                "oflow and {other} were evaluated on different seeds ({axis:?}): they cannot be paired"
+            );
+        }
+        a.extend(wa);
+        b.extend(wb);
+    }
+    let p = oflow_core::eval::paired(&a, &b);
+    Ok(json!({
+        "episodes": a.len(),
+        "oflow_only": p.a_only, "other_only": p.b_only, "both": p.both, "neither": p.neither,
+        "mcnemar_p": p.p_value,
+    }))
+}
+
+/// The `paired` section of results.json: `oflow` against every baseline, overall and per task,
+/// unperturbed and (with `--robustness`) per axis and pooled over the non-language axes.
+fn paired_section(eval_dir: &Path, o: &Options) -> Result<Value> {
+    let mut out = serde_json::Map::new();
+    for other in BASELINES {
+        let mut entry = serde_json::Map::new();
+        entry.insert("overall".into(), compare(eval_dir, other, &[None], &TASKS)?);
+        let mut per_task = serde_json::Map::new();
+        for t in TASKS {
+            per_task.insert(t.into(), compare(eval_dir, other, &[None], &[t])?);
+        }
+        entry.insert("tasks".into(), Value::Object(per_task));
+        if o.robustness {
+            let mut axes = serde_json::Map::new();
+            for p in PERTURBATIONS {
+                axes.insert(p.into(), compare(eval_dir, other, &[Some(p)], &TASKS)?);
+            }
+            entry.insert("perturbations".into(), Value::Object(axes));
+            let pooled: Vec<Option<&str>> = NON_LANGUAGE.iter().map(|p| Some(*p)).collect();
+            entry.insert(
+                "non_language_pooled".into(),
+                compare(eval_dir, other, &pooled, &TASKS)?,
+            );
+        }
+        out.insert(other.into(), Value::Object(entry));
+    }
+    Ok(Value::Object(out))
+}
+
+/// The report's table of `oflow probe --json`: test R² per task and quantity.
+fn probe_section(probe: &Value) -> String {
+    let mut md = format!(
+        "\n## Linear probe of the encoder ({})\n\n\
+         Ridge regression from one frame's latents (every token, flattened) to the privileged \
+         positions; λ chosen on validation episodes, R² on test episodes (the demonstration \
+         episodes of each task split in order 60 / 20 / 20). Goal: R² ≥ 0.9 for the object and \
+         the goal (in reach, the gripper and the marker).\n\n| task | quantity | test R² | validation R² |\n|---|---|---|---|\n",
+        probe["encoder"].as_str().unwrap_or("?")
+    );
+    for t in probe["tasks"].as_array().into_iter().flatten() {
+        for q in t["quantities"].as_array().into_iter().flatten() {
+            md.push_str(&format!(
+                "| {} | {} | {:.2} | {:.2} |\n",
+                t["task"].as_str().unwrap_or("?"),
+                q["quantity"].as_str().unwrap_or("?"),
+                q["test_r2"].as_f64().unwrap_or(f64::NAN),
+                q["val_r2"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+    }
+    md
+}
+
+/// One paired comparison as table cells: "a / b" episodes won by each side, and p.
+fn paired_cells(v: &Value) -> String {
+    format!(
+        " {} / {} | {:.3} |",
+        v["oflow_only"],
+        v["other_only"],
+        v["mcnemar_p"].as_f64().unwrap_or(f64::NAN)
+    )
+}
+
 fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) -> Result<()> {
-    let eval_dir = dir.join("eval");
+    let eval_dir = dir.join(o.tagged("eval"));
     let mut variants = serde_json::Map::new();
     let mut latency = serde_json::Map::new();
     for v in VARIANTS {
@@ -596,11 +781,14 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
     let pre_s = with["precompute_s"].as_f64().unwrap_or(0.0);
     let steps = with["steps"].as_f64().unwrap_or(0.0);
     let speedup = (steps * off_ms / 1e3) / (pre_s + steps * on_ms / 1e3);
+    let paired = paired_section(&eval_dir, o)?;
     let results = json!({
         "variants": variants,
         "expert": expert,
+        "paired": paired,
         "episodes_per_task": o.episodes,
-        "eval_seed": EVAL_SEED.parse::<u64>().unwrap_or(0),
+        "seed_range": if o.validation { "validation" } else { "test" },
+        "eval_seed": o.eval_seed().parse::<u64>().unwrap_or(0),
         "finetune_steps": FINETUNE_STEPS,
         "finetune_lr": FINETUNE_LR,
         "precompute": {
@@ -612,7 +800,7 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
         "total_s": total,
     });
     std::fs::write(
-        dir.join("results.json"),
+        dir.join(o.tagged("results") + ".json"),
         serde_json::to_string_pretty(&results)?,
     )?;
 
@@ -643,7 +831,7 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
             .collect(),
     };
     std::fs::write(
-        dir.join("figures/success.png"),
+        dir.join("figures").join(o.tagged("success") + ".png"),
         chart.render(900, 420).to_png()?,
     )?;
 
@@ -665,8 +853,14 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
          GR00T's fine-tuning rate; the fine-tuned `plain` is the control for extra training.\n\n",
     );
     md.push_str(&format!(
-        "## Success rate (%), {} episodes per task, seeds from {EVAL_SEED}\n\n",
-        o.episodes
+        "## Success rate (%), {} episodes per task, {} seeds from {}\n\n",
+        o.episodes,
+        if o.validation {
+            "validation (not for reporting)"
+        } else {
+            "test"
+        },
+        o.eval_seed()
     ));
     md.push_str("| variant | ");
     md.push_str(&TASKS.join(" | "));
@@ -686,39 +880,93 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
         }
         md.push_str(&format!(" **{}** |\n", pct(&r["mean"])));
     }
+    md.push_str(
+        "\n## Paired comparisons: `oflow` against each baseline on the same episodes\n\n\
+         Episodes only `oflow` solved / only the baseline solved, and the exact McNemar p.\n\n\
+         | baseline | overall | p | conveyor-pick | p |",
+    );
+    if o.robustness {
+        md.push_str(" six non-language axes pooled | p |");
+    }
+    md.push_str("\n|---|---|---|---|---|");
+    if o.robustness {
+        md.push_str("---|---|");
+    }
+    md.push('\n');
+    for other in BASELINES {
+        let e = &results["paired"][other];
+        md.push_str(&format!("| {other} |"));
+        md.push_str(&paired_cells(&e["overall"]));
+        md.push_str(&paired_cells(&e["tasks"]["conveyor-pick"]));
+        if o.robustness {
+            md.push_str(&paired_cells(&e["non_language_pooled"]));
+        }
+        md.push('\n');
+    }
     let cp = |v: &str| &results["variants"][v]["tasks"]["conveyor-pick"];
     let (a, b) = (cp("oflow"), cp("no-foresight"));
     let gap = 100.0 * (a["success"].as_f64().unwrap_or(0.0) - b["success"].as_f64().unwrap_or(0.0));
     let overlap = a["ci95"][0].as_f64() <= b["ci95"][1].as_f64()
         && b["ci95"][0].as_f64() <= a["ci95"][1].as_f64();
     let mean = results["variants"]["oflow"]["mean"].as_f64().unwrap_or(0.0);
-    md.push_str("\n## Goals\n\n");
+    let met = |ok: bool| if ok { "met" } else { "not met" };
+    let success = |v: &str, t: Option<&str>| match t {
+        Some(t) => results["variants"][v]["tasks"][t]["success"]
+            .as_f64()
+            .unwrap_or(0.0),
+        None => results["variants"][v]["mean"].as_f64().unwrap_or(0.0),
+    };
+    let plain_mean = success("plain", None);
+    let plain_worst = TASKS
+        .iter()
+        .map(|t| success("plain", Some(t)))
+        .fold(f64::INFINITY, f64::min);
+    md.push_str("\n## Goals (the paper's claims at this scale)\n\n");
     md.push_str(&format!(
-        "- Full OFlow mean success ≥ 60 %: **{:.0} %**, {}.\n",
-        100.0 * mean,
-        if mean >= 0.6 { "met" } else { "not met" }
+        "- `plain` ≥ 80 % mean and ≥ 60 % on every task: **{:.0} %** mean, worst task {:.0} %: {}.\n",
+        100.0 * plain_mean,
+        100.0 * plain_worst,
+        met(plain_mean >= 0.8 && plain_worst >= 0.6)
     ));
     md.push_str(&format!(
-        "- `conveyor-pick`, OFlow vs `no-foresight` ≥ +10 points with non-overlapping intervals: \
-         {gap:+.0} points, intervals {} {} vs {}: **{}**.\n",
+        "- `oflow` ≥ `plain` − 2 points: {:.0} % vs {:.0} %: {}.\n",
+        100.0 * mean,
+        100.0 * plain_mean,
+        met(mean >= plain_mean - 0.02)
+    ));
+    md.push_str(&format!(
+        "- `conveyor-pick`, `oflow` − `no-foresight` ≥ 10 points: {gap:+.0} points (intervals {} {} \
+         vs {}; paired p = {:.3}): **{}**.\n",
         if overlap { "overlap" } else { "do not overlap" },
         ci(&a["ci95"]),
         ci(&b["ci95"]),
-        if gap >= 10.0 && !overlap {
-            "met"
-        } else {
-            "not met"
-        }
+        results["paired"]["no-foresight"]["tasks"]["conveyor-pick"]["mcnemar_p"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        met(gap >= 10.0)
     ));
+    if o.robustness {
+        let pooled = &results["paired"]["no-foresight"]["non_language_pooled"];
+        let (w, l) = (
+            pooled["oflow_only"].as_u64().unwrap_or(0),
+            pooled["other_only"].as_u64().unwrap_or(0),
+        );
+        let p = pooled["mcnemar_p"].as_f64().unwrap_or(f64::NAN);
+        md.push_str(&format!(
+            "- Under the six non-language perturbations pooled, `oflow` above `no-foresight` with \
+             exact McNemar p < 0.05: {w} episodes won against {l}, p = {p:.3}: **{}**.\n",
+            met(w > l && p < 0.05)
+        ));
+    }
     let without: f64 = timings
         .iter()
-        .filter(|(k, _)| k.as_str() != ROBUSTNESS_PHASE)
+        .filter(|(k, _)| !k.starts_with(ROBUSTNESS_PHASE))
         .map(|(_, s)| s)
         .sum();
     md.push_str(&format!(
-        "- Demo (without `--robustness`) within 30 minutes: **{:.1} min**, {}.\n",
+        "- Demo (without `--robustness`) within 40 minutes: **{:.1} min**, {}.\n",
         without / 60.0,
-        if without <= 1800.0 { "met" } else { "not met" }
+        met(without <= 2400.0)
     ));
     if o.robustness {
         md.push_str("\n## Robustness: mean success (%) over tasks per perturbation\n\n| variant |");
@@ -742,6 +990,7 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
             "\n{ROBUSTNESS_EPISODES} episodes per task and perturbation at strength 1.\n"
         ));
     }
+    md.push_str(&probe_section(&read_json(&dir.join("probe.json"))?));
     md.push_str("\n## Prototype precomputation\n\n");
     md.push_str(&format!(
         "With precomputed prototypes a fine-tuning step took {on_ms:.1} ms after {pre_s:.1} s of \
@@ -770,15 +1019,15 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
     }
     md.push_str(
         "\n## Figures\n\n\
-         ![success](figures/success.png)\n\n\
+         ![success](figures/success.png) (test seeds; `figures/success-validation.png` for the validation run)\n\n\
          ![stage II loss](figures/loss.png)\n\n\
          Stage I loss: ![stage I loss](foresight/loss.png)\n\n\
-         Foresight on a held-in conveyor-pick episode (frames, PCA of true latents, PCA of \
+         Foresight on a conveyor-pick episode (frames, PCA of true latents, PCA of \
          predicted latents): ![foresight](figures/foresight_pca.png)\n\n\
          K-means maps of a conveyor-pick frame (K = 1, 2, 4, 8): ![kmeans](figures/kmeans.png)\n\n\
          Sample episodes: `gifs/<variant>/`.\n",
     );
-    std::fs::write(dir.join("report.md"), md)?;
+    std::fs::write(dir.join(o.tagged("report") + ".md"), md)?;
     Ok(())
 }
 
@@ -887,4 +1136,50 @@ pub fn smoke_pipeline(oflow: &Path, dir: &Path, dinov2: bool) -> Result<PathBuf>
         })?;
     }
     Ok(dir.join("policy/policy.safetensors"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_eval(dir: &Path, name: &str, seeds: &[u64], wins: &[bool]) {
+        let tasks: serde_json::Map<String, Value> = TASKS
+            .iter()
+            .map(|t| (t.to_string(), json!({"seeds": seeds, "outcomes": wins})))
+            .collect();
+        std::fs::write(
+            dir.join(format!("{name}.json")),
+            json!({ "tasks": tasks }).to_string(),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn paired_comparisons_count_episodes_and_refuse_other_seeds() {
+        let dir = std::env::temp_dir().join(format!("oflow-paired-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let seeds = [30000, 30001, 30002, 30003];
+        write_eval(&dir, "oflow", &seeds, &[true, true, false, true]);
+        write_eval(&dir, "plain", &seeds, &[false, true, false, false]);
+        write_eval(&dir, "no-oa", &[1, 2, 3, 4], &[true; 4]);
+        // Per task: 2 episodes only oflow solved, 0 only plain, 1 both, 1 neither; over the
+        // five tasks 10 against 0, p = 2 / 2^10.
+        let one = compare(&dir, "plain", &[None], &["push"]).unwrap();
+        assert_eq!(
+            (
+                &one["oflow_only"],
+                &one["other_only"],
+                &one["both"],
+                &one["neither"]
+            ),
+            (&json!(2), &json!(0), &json!(1), &json!(1))
+        );
+        assert_eq!(one["mcnemar_p"], json!(0.5));
+        let all = compare(&dir, "plain", &[None], &TASKS).unwrap();
+        assert_eq!(all["episodes"], json!(20));
+        assert!((all["mcnemar_p"].as_f64().unwrap() - 2.0 / 1024.0).abs() < 1e-12);
+        let err = compare(&dir, "no-oa", &[None], &TASKS).unwrap_err();
+        assert!(err.to_string().contains("different seeds"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

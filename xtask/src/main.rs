@@ -42,7 +42,7 @@ fn run() -> Result<()> {
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
                  openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
                  bench <sim|data|encoder|foresight|factorization|policy|server|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
-                 demo [--run-dir DIR] [--robustness] [--episodes N]  the main job: data, both stages, every variant, closed-loop evaluation, report.md and results.json\n  \
+                 demo [--run-dir DIR] [--robustness] [--episodes N] [--validation]  the main job: data, both stages, every variant, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
                  metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \

@@ -9,8 +9,8 @@ use clap::Args;
 use oflow_data::LeRobotDataset;
 use oflow_encoder::{ImageEncoder, RgbRef};
 use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
-use oflow_policy::{Latency, LoadOptions, Policy, PolicyInput};
-use oflow_sim::{Env, EnvConfig, Perturbation, PerturbationKind, STATE_DIM};
+use oflow_policy::{Latency, LoadOptions, ObservationSource, Policy, PolicyInput};
+use oflow_sim::{ENV_STATE_DIM, Env, EnvConfig, Perturbation, PerturbationKind, STATE_DIM};
 use oflow_trainer::stage2::{
     Frozen, PolicyData, PolicyRunOptions, PolicyTemplate, PolicyTrainConfig, PolicyTrainSettings,
     STATE_FILE, load_foresight, train_policy,
@@ -107,6 +107,11 @@ pub struct TrainPolicyArgs {
     /// Override `[policy] variant` (oflow, no-foresight, no-oa, plain).
     #[arg(long)]
     variant: Option<String>,
+    /// Override `[policy] observation`: `camera`, or `environment-state` (the privileged
+    /// diagnostic: a `plain` head on `observation.environment_state`, images masked; its
+    /// success bounds what the head and recipe can do and is never a camera result).
+    #[arg(long)]
+    observation: Option<String>,
     /// Override `[train] steps`.
     #[arg(long)]
     steps: Option<u64>,
@@ -161,6 +166,13 @@ fn data_paths(
 
 pub fn train(args: TrainPolicyArgs) -> Result<()> {
     let mut config = PolicyRunConfig::load(&args.config)?;
+    if let Some(o) = &args.observation {
+        config.policy.observation = match o.as_str() {
+            "camera" => ObservationSource::Camera,
+            "environment-state" => ObservationSource::EnvironmentState,
+            other => bail!("--observation {other}: expected camera or environment-state"),
+        };
+    }
     if let Some(v) = &args.variant {
         config.policy.variant = v.parse()?;
     }
@@ -260,7 +272,12 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         policy: config.policy.clone(),
         train: config.train.clone(),
     };
-    let data = PolicyData::new(&dataset, cache, config.policy.head.action_horizon)?;
+    let data = PolicyData::new(
+        &dataset,
+        cache,
+        config.policy.head.action_horizon,
+        config.policy.observation,
+    )?;
     let frozen = match (&foresight_path, plain_encoder) {
         (Some(path), _) => load_foresight(
             path,
@@ -425,11 +442,16 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         },
         &device,
     )?;
-    if policy.state_dim() != STATE_DIM || policy.action_dim() != 3 {
+    // The privileged diagnostic reads the simulator's environment state instead of the robot
+    // state (and masks the image); it is evaluated the same way and labeled in the report.
+    let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
+    let sim_state_dim = if privileged { ENV_STATE_DIM } else { STATE_DIM };
+    if policy.state_dim() != sim_state_dim || policy.action_dim() != 3 {
         bail!(
-            "{}: the policy takes {} state values and gives {} action values, the simulator has {STATE_DIM} and 3",
+            "{}: the policy takes {} {} values and gives {} action values, the simulator has {sim_state_dim} and 3",
             args.policy.display(),
             policy.state_dim(),
+            policy.spec().observation.state_key(),
             policy.action_dim()
         );
     }
@@ -481,15 +503,20 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 break;
             }
             let observations: Vec<_> = active.iter().map(|&i| envs[i].observation()).collect();
+            let env_states: Vec<_> = active
+                .iter()
+                .map(|&i| envs[i].environment_state())
+                .collect();
             let inputs: Vec<PolicyInput<'_>> = observations
                 .iter()
-                .map(|o| PolicyInput {
+                .zip(&env_states)
+                .map(|(o, e)| PolicyInput {
                     image: RgbRef {
                         width: o.image.width,
                         height: o.image.height,
                         data: &o.image.rgb,
                     },
-                    state: &o.state,
+                    state: if privileged { e } else { &o.state },
                     instruction: &o.instruction,
                 })
                 .collect();
@@ -540,10 +567,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 );
             }
         });
+        // Per-episode outcomes in seed order, so that variants run on the same seeds can be
+        // compared episode by episode (paired statistics).
+        let outcomes: Vec<bool> = envs.iter().map(|e| e.success()).collect();
+        let seeds: Vec<u64> = configs.iter().map(|c| c.seed).collect();
         per_task.insert(
             task.name().into(),
             json!({"success": rate, "ci95": [lo, hi], "episodes": n, "successes": ok,
-                   "mean_steps": steps as f64 / n.max(1) as f64}),
+                   "mean_steps": steps as f64 / n.max(1) as f64,
+                   "seeds": seeds, "outcomes": outcomes}),
         );
         total += n;
         total_ok += ok;
@@ -553,6 +585,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     let report = json!({
         "policy": args.policy.display().to_string(),
         "variant": policy.spec().variant.name(),
+        "observation": policy.spec().observation.name(),
         "perturbation": perturbation.map(|p| p.kind.name()),
         "strength": perturbation.map(|p| p.strength),
         "exec_horizon": args.exec_horizon,

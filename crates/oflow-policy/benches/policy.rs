@@ -61,6 +61,7 @@ fn spec(size: &Size) -> PolicySpec {
         state_indices: None,
         action_dim: 3,
         embodiment: 0,
+        observation: Default::default(),
     };
     spec.head.objects = spec.object_branch();
     spec

@@ -5,12 +5,12 @@
 
 use std::time::Instant;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 use oflow_action_expert::ObjectTokens;
 use oflow_vl::{StandIn, VlTokens};
 use rand_chacha::ChaCha8Rng;
 
-use crate::{ForesightObjects, PolicyError, PolicySpec, Variant};
+use crate::{ForesightObjects, ObservationSource, PolicyError, PolicySpec, Variant};
 
 /// Time spent in the frozen stages of one call, in milliseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -29,6 +29,8 @@ pub struct Conditioner {
     patch_pool: usize,
     vl: StandIn,
     objects: Option<ForesightObjects>,
+    /// The privileged diagnostic masks the image tokens out.
+    image_tokens: bool,
 }
 
 impl Conditioner {
@@ -52,6 +54,7 @@ impl Conditioner {
             patch_pool: spec.patch_pool,
             vl: StandIn::new(spec.vl.clone(), device),
             objects,
+            image_tokens: spec.observation == ObservationSource::Camera,
         })
     }
 
@@ -65,12 +68,25 @@ impl Conditioner {
         self.objects.as_ref()
     }
 
-    /// ψ of a batch: pooled current-frame tokens and hashed instruction words.
+    /// ψ of a batch: pooled current-frame tokens and hashed instruction words. For the
+    /// privileged diagnostic ([`ObservationSource::EnvironmentState`]) the image tokens are
+    /// zeroed and masked, so only the words (and the state input) inform the head.
     ///
     /// # Shapes
     /// `latents`: raw `[B, L, C]` → tokens `[B, T, V]` with mask `[B, T]`.
     pub fn vl(&self, latents: Tensor<3>, instructions: &[&str]) -> Result<VlTokens, PolicyError> {
-        Ok(self.vl.encode(latents, self.grid, instructions)?)
+        let vl = self.vl.encode(latents, self.grid, instructions)?;
+        if self.image_tokens {
+            return Ok(vl);
+        }
+        let [b, t, v] = vl.tokens.dims();
+        let images = self.vl.config().pool * self.vl.config().pool;
+        let device = vl.tokens.device();
+        let keep: Vec<bool> = (0..b * t).map(|i| i % t >= images).collect();
+        let keep = Tensor::<2, Bool>::from_data(TensorData::new(keep, [b, t]), &device);
+        let mask = vl.mask.bool_and(keep.clone());
+        let tokens = vl.tokens * keep.float().unsqueeze_dim::<3>(2).expand([b, t, v]);
+        Ok(VlTokens { tokens, mask })
     }
 
     /// The variant's object tokens (`None` for `plain`).

@@ -48,7 +48,7 @@ mod spec;
 pub use conditioner::{Conditioner, FrozenTimings, pooled_patches};
 pub use objects::ForesightObjects;
 pub use policy::{Inference, Latency, LoadOptions, Policy, PolicyInput};
-pub use spec::{ForesightSpec, MinMax, Normalization, PolicySpec, Variant};
+pub use spec::{ForesightSpec, MinMax, Normalization, ObservationSource, PolicySpec, Variant};
 
 /// What can go wrong.
 #[derive(Debug, thiserror::Error)]

@@ -66,6 +66,38 @@ impl std::str::FromStr for Variant {
     }
 }
 
+/// What the action expert observes besides the instruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObservationSource {
+    /// The camera (through the encoder) and the robot state (`observation.state`): a real
+    /// policy.
+    #[default]
+    Camera,
+    /// The privileged scene state (`observation.environment_state`) as the state input, with
+    /// the image tokens masked out: a diagnostic ceiling of what the head and the training
+    /// recipe can do, never reported as a camera policy. `plain` only.
+    EnvironmentState,
+}
+
+impl ObservationSource {
+    /// The dataset feature the state input comes from.
+    pub fn state_key(&self) -> &'static str {
+        match self {
+            ObservationSource::Camera => "observation.state",
+            ObservationSource::EnvironmentState => "observation.environment_state",
+        }
+    }
+
+    /// The name used in configs and reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            ObservationSource::Camera => "camera",
+            ObservationSource::EnvironmentState => "environment-state",
+        }
+    }
+}
+
 /// The frozen stage-I model a policy rolls out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -110,6 +142,14 @@ pub struct PolicySpec {
     pub action_dim: usize,
     /// Embodiment slot of the category-specific layers.
     pub embodiment: usize,
+    /// Camera (default) or the privileged scene state (a diagnostic; see
+    /// [`ObservationSource`]). Files written before this field existed are camera policies.
+    #[serde(default, skip_serializing_if = "is_camera")]
+    pub observation: ObservationSource,
+}
+
+fn is_camera(o: &ObservationSource) -> bool {
+    *o == ObservationSource::Camera
 }
 
 impl PolicySpec {
@@ -141,6 +181,14 @@ impl PolicySpec {
     pub fn validate(&self) -> Result<(), PolicyError> {
         let bad = |m: String| Err(PolicyError::Config(m));
         self.head.validate()?;
+        if self.observation == ObservationSource::EnvironmentState && self.variant != Variant::Plain
+        {
+            return bad(format!(
+                "observation = \"environment-state\" is the privileged diagnostic of the plain head; \
+                 variant '{}' attends to object tokens of camera latents (use variant = \"plain\")",
+                self.variant.name()
+            ));
+        }
         if self.head.objects != self.object_branch() {
             return bad(format!(
                 "head.objects is {:?} but variant '{}' needs {:?}",
@@ -353,6 +401,7 @@ mod tests {
             state_indices: None,
             action_dim: 2,
             embodiment: 0,
+            observation: Default::default(),
         };
         let stats = MinMax {
             min: vec![0.0, 0.0, 0.0],

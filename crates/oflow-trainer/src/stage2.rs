@@ -31,7 +31,7 @@ use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use oflow_action_expert::{ActionHead, ActionHeadConfig, ObjectTokens};
 use oflow_core::artifact::sha256_file;
-use oflow_data::{ACTION_KEY, LeRobotDataset, STATE_KEY, action_chunk};
+use oflow_data::{ACTION_KEY, LeRobotDataset, action_chunk};
 use oflow_encoder::EncoderSpec;
 use oflow_factorization::FactorizerConfig;
 use oflow_foresight::{RolloutConfig, checkpoint as foresight_checkpoint};
@@ -41,7 +41,8 @@ use oflow_nn::noise::{Stream, gaussian, rng_for};
 use oflow_nn::params::stable_param_ids;
 use oflow_policy::checkpoint::{self, PolicyWeights};
 use oflow_policy::{
-    Conditioner, ForesightObjects, ForesightSpec, MinMax, Normalization, PolicySpec, Variant,
+    Conditioner, ForesightObjects, ForesightSpec, MinMax, Normalization, ObservationSource,
+    PolicySpec, Variant,
 };
 use oflow_vl::StandInConfig;
 use rand::Rng;
@@ -91,6 +92,11 @@ pub struct PolicyTemplate {
     /// The state entries the action expert sees (default: all).
     #[serde(default)]
     pub state_indices: Option<Vec<usize>>,
+    /// `"camera"` (default) or `"environment-state"`: the privileged diagnostic, whose state
+    /// input is the dataset's `observation.environment_state` and whose image tokens are
+    /// masked (variant `plain` only).
+    #[serde(default)]
+    pub observation: ObservationSource,
 }
 
 /// Optimization settings of stage II (`[train]`); defaults are GR00T's fine-tuning recipe.
@@ -303,25 +309,37 @@ pub struct PolicyData {
     state_dim: usize,
     action_dim: usize,
     normalization: Normalization,
+    observation: ObservationSource,
 }
 
 impl PolicyData {
-    /// Read states, actions and instructions of every episode of `dataset`, and check that
-    /// `cache` was made from it.
+    /// Read states (from `observation`'s key), actions and instructions of every episode of
+    /// `dataset`, and check that `cache` was made from it.
     pub fn new(
         dataset: &LeRobotDataset,
         cache: LatentCache,
         horizon: usize,
+        observation: ObservationSource,
     ) -> Result<Self, TrainError> {
         let identity = oflow_data::DatasetIdentity::of(dataset).map_err(data_err)?;
         cache.check_dataset(&identity)?;
+        let state_key = observation.state_key();
+        if !dataset.features().contains_key(state_key) {
+            return Err(TrainError::Data(format!(
+                "{}: observation = \"{}\" reads '{state_key}', which the dataset does not record \
+                 (datasets collected by `oflow sim collect` record 'observation.environment_state'; \
+                 re-collect older ones)",
+                dataset.root().display(),
+                observation.name()
+            )));
+        }
         let mut samples = Vec::new();
         let mut instructions: Vec<String> = Vec::new();
         let (mut state_rows, mut action_rows) = (Vec::new(), Vec::new());
         let (mut state_dim, mut action_dim) = (0, 0);
         for (pos, meta) in dataset.episodes().iter().enumerate() {
             let episode = dataset.read_episode_vectors(pos).map_err(data_err)?;
-            let states = episode.vector(STATE_KEY).map_err(data_err)?;
+            let states = episode.vector(state_key).map_err(data_err)?;
             let actions = episode.vector(ACTION_KEY).map_err(data_err)?;
             let cached = cache.episode(meta.index)?;
             if cached.len() != episode.length {
@@ -394,6 +412,7 @@ impl PolicyData {
             state_dim,
             action_dim,
             normalization,
+            observation,
         })
     }
 
@@ -477,7 +496,15 @@ pub fn resolve_spec(
         state_indices: template.state_indices.clone(),
         action_dim: data.action_dim,
         embodiment: template.embodiment,
+        observation: data.observation,
     };
+    if template.observation != data.observation {
+        return Err(TrainError::Config(format!(
+            "[policy] observation = \"{}\" but the data was read for \"{}\"",
+            template.observation.name(),
+            data.observation.name()
+        )));
+    }
     spec.head.objects = spec.object_branch();
     spec.validate()?;
     Ok(spec)

@@ -46,10 +46,10 @@ fn frame(f: usize, e: usize) -> Vec<u8> {
     rgb
 }
 
-/// A dataset of a square moving right (2 state values, 2 action values), its latent cache,
-/// and a foresight checkpoint trained for a few steps on it.
-fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::path::PathBuf) {
-    let spec = DatasetSpec {
+/// One top camera of SIDE² pixels and the given vector names.
+fn dataset_spec(state: &[&str], action: &[&str], environment_state: &[&str]) -> DatasetSpec {
+    let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
+    DatasetSpec {
         fps: 10,
         robot_type: "test".into(),
         cameras: vec![CameraSpec {
@@ -57,10 +57,16 @@ fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::
             height: SIDE as u32,
             width: SIDE as u32,
         }],
-        state_names: vec!["x".into(), "v".into()],
-        action_names: vec!["dx".into(), "grip".into()],
-        environment_state_names: vec![],
-    };
+        state_names: names(state),
+        action_names: names(action),
+        environment_state_names: names(environment_state),
+    }
+}
+
+/// A dataset of a square moving right (2 state values, 2 action values), its latent cache,
+/// and a foresight checkpoint trained for a few steps on it.
+fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::path::PathBuf) {
+    let spec = dataset_spec(&["x", "v"], &["dx", "grip"], &["x", "v", "square_x"]);
     let data = dir.join("data");
     if !data.exists() {
         let mut writer = DatasetWriter::create(&data, spec, false).unwrap();
@@ -70,7 +76,7 @@ fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::
                     images: vec![frame(f, e)],
                     state: vec![f as f32, 1.0],
                     action: vec![0.5 + 0.1 * e as f32, (f % 2) as f32],
-                    environment_state: vec![],
+                    environment_state: vec![f as f32, 1.0, ((f + 3 * e) % 20) as f32],
                 })
                 .collect();
             writer
@@ -188,6 +194,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             },
             embodiment: 0,
             state_indices: None,
+            observation: Default::default(),
         },
         train: PolicyTrainSettings {
             steps,
@@ -216,7 +223,12 @@ fn train(
 ) -> Result<Vec<PolicyStepReport>, oflow_trainer::TrainError> {
     let (dataset, cache, foresight) = setup(dir, foresight_seed);
     let device = Device::flex();
-    let data = PolicyData::new(&dataset, cache, config.policy.head.action_horizon)?;
+    let data = PolicyData::new(
+        &dataset,
+        cache,
+        config.policy.head.action_horizon,
+        config.policy.observation,
+    )?;
     let frozen = load_foresight(
         &foresight,
         config.policy.factorizer.clone(),
@@ -550,7 +562,7 @@ fn a_plain_policy_needs_only_the_encoder() {
     let tmp = tempfile::tempdir().unwrap();
     let (dataset, cache, _) = setup(tmp.path(), 0);
     let device = Device::flex();
-    let data = PolicyData::new(&dataset, cache, 4).unwrap();
+    let data = PolicyData::new(&dataset, cache, 4, Default::default()).unwrap();
     let frozen =
         oflow_trainer::stage2::Frozen::encoder_only(encoder_spec(), data.cache(), &device).unwrap();
     let run = |variant: Variant, dir: &str| {
@@ -590,4 +602,80 @@ fn a_plain_policy_needs_only_the_encoder() {
         .unwrap()
         .to_string();
     assert!(e.contains("encoder"), "{e}");
+}
+
+/// The privileged diagnostic: a `plain` head reads `observation.environment_state` as its state
+/// and never the image (two different images give the same chunk); other variants, and a
+/// dataset without the column, are refused by name.
+#[test]
+fn the_privileged_state_policy_ignores_images_and_needs_the_column() {
+    use oflow_policy::ObservationSource;
+    let tmp = tempfile::tempdir().unwrap();
+    let mut c = config(Variant::Plain, 3);
+    c.policy.observation = ObservationSource::EnvironmentState;
+    train(tmp.path(), 0, &c, "privileged", PolicyRunOptions::default()).unwrap();
+    let device = Device::flex();
+    let file = tmp.path().join("privileged").join(POLICY_FILE);
+    let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
+    assert_eq!(
+        policy.spec().observation,
+        ObservationSource::EnvironmentState
+    );
+    assert_eq!(policy.state_dim(), 3, "the environment state's width");
+    let (a, b) = (frame(3, 0), frame(9, 2));
+    let input = |image: &[u8]| -> Vec<f32> {
+        let inputs = [PolicyInput {
+            image: RgbRef {
+                width: SIDE as u32,
+                height: SIDE as u32,
+                data: image,
+            },
+            state: &[3.0, 1.0, 6.0],
+            instruction: "push",
+        }];
+        policy.infer(&inputs, 11).unwrap().actions.remove(0)
+    };
+    assert_eq!(input(&a), input(&b), "the image must not matter");
+
+    c.policy.variant = Variant::NoForesight;
+    let e = train(tmp.path(), 0, &c, "bad", PolicyRunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("observation") && e.contains("plain"), "{e}");
+
+    // A dataset without the column is refused, naming it.
+    let dir = tmp.path().join("no-env");
+    let spec = dataset_spec(&["x"], &["dx"], &[]);
+    let mut writer = DatasetWriter::create(&dir.join("data"), spec, false).unwrap();
+    let frames: Vec<FrameRecord> = (0..6)
+        .map(|f| FrameRecord {
+            images: vec![frame(f, 0)],
+            state: vec![f as f32],
+            action: vec![0.5],
+            environment_state: vec![],
+        })
+        .collect();
+    writer.add_episode("push", &frames).unwrap();
+    writer.finish().unwrap();
+    let dataset = LeRobotDataset::open(&dir.join("data")).unwrap();
+    let encoder = ImageEncoder::from_spec(&encoder_spec(), &device).unwrap();
+    let options = EncodeOptions {
+        dtype: LatentDtype::F32,
+        ..Default::default()
+    };
+    encode_dataset(
+        &dataset,
+        &encoder,
+        &device,
+        &dir.join("latents"),
+        &options,
+        |_| {},
+    )
+    .unwrap();
+    let cache = LatentCache::open(&dir.join("latents")).unwrap();
+    let e = PolicyData::new(&dataset, cache, 4, ObservationSource::EnvironmentState)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("observation.environment_state"), "{e}");
 }

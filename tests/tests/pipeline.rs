@@ -158,6 +158,64 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
         &["--exec-horizon", "4"],
     );
     assert_eq!(report["tasks"], again["tasks"]);
+    // Per-episode seeds and outcomes, for paired comparisons of variants.
+    let reach = &report["tasks"]["reach"];
+    assert_eq!(reach["seeds"], serde_json::json!([10000, 10001]));
+    let wins = reach["outcomes"].as_array().unwrap();
+    assert_eq!(
+        wins.iter().filter(|w| w.as_bool().unwrap()).count() as u64,
+        reach["successes"].as_u64().unwrap()
+    );
+
+    // Open-loop error on the recorded demonstrations.
+    let data = dir.join("foresight/data");
+    let out = ok(&[
+        "open-loop",
+        "--policy",
+        s(&policy),
+        "--dataset",
+        s(&data),
+        "--stride",
+        "4",
+        "--json",
+    ]);
+    let open: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(open["frames"].as_u64().unwrap() > 0, "{open}");
+    for key in ["first_action_mse", "chunk_mse"] {
+        let v = open[key].as_f64().unwrap();
+        assert!(v.is_finite() && v >= 0.0, "{key}: {open}");
+    }
+
+    // The privileged-state diagnostic trains from the same data and is evaluated on the
+    // simulator's environment state.
+    let privileged = dir.join("privileged");
+    ok(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--variant",
+        "plain",
+        "--observation",
+        "environment-state",
+        "--foresight",
+        s(&dir.join("foresight/foresight.safetensors")),
+        "--run-dir",
+        s(&privileged),
+    ]);
+    let report = eval(&privileged.join("policy.safetensors"), "reach", "1", &[]);
+    assert_eq!(report["observation"], "environment-state");
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--observation",
+        "x-ray",
+        "--foresight",
+        s(&dir.join("foresight/foresight.safetensors")),
+        "--run-dir",
+        s(&dir.join("bad-observation")),
+    ]);
+    assert!(e.contains("--observation x-ray"), "{e}");
 
     let foresight = dir.join("foresight/foresight.safetensors");
     let e = failure(&["eval", "--policy", s(&foresight), "--task", "reach"]);

@@ -11,6 +11,7 @@ mod encoder_cmd;
 mod factorize_cmd;
 mod foresight_cmd;
 mod latents_cmd;
+mod open_loop_cmd;
 mod plot;
 mod policy_cmd;
 mod probe_cmd;
@@ -59,6 +60,8 @@ enum Command {
     TrainPolicy(policy_cmd::TrainPolicyArgs),
     /// Closed-loop success of a policy in the simulator (95 % Wilson intervals).
     Eval(policy_cmd::EvalArgs),
+    /// A policy's error on recorded (held-out) demonstrations: first action and whole chunk.
+    OpenLoop(open_loop_cmd::OpenLoopArgs),
     /// Serve a policy over the openpi websocket protocol (openpi-client works unchanged).
     Serve(serve_cmd::ServeArgs),
     /// Object-aware factorization: hierarchical K-means over patch features.
@@ -89,6 +92,7 @@ fn main() {
         Command::Factorize(cmd) => factorize_cmd::run(cmd),
         Command::TrainPolicy(args) => policy_cmd::train(args),
         Command::Eval(args) => policy_cmd::eval(args),
+        Command::OpenLoop(args) => open_loop_cmd::run(args),
         Command::Serve(args) => serve_cmd::run(args),
     };
     if let Err(err) = result {

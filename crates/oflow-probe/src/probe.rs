@@ -107,8 +107,12 @@ fn quantities(names: &[String]) -> Vec<Quantity> {
         .collect()
 }
 
-/// Task of every episode: `meta/oflow_sim.json` when present, else the first instruction.
-fn episode_tasks(dataset: &LeRobotDataset) -> Result<BTreeMap<usize, String>, ProbeError> {
+/// Task of every episode (by dataset index): `meta/oflow_sim.json` when present, else the
+/// episode's first instruction.
+///
+/// # Errors
+/// A provenance file that does not parse or lacks `episodes[].{episode_index, task}`.
+pub fn episode_tasks(dataset: &LeRobotDataset) -> Result<BTreeMap<usize, String>, ProbeError> {
     let provenance = dataset.root().join("meta/oflow_sim.json");
     if provenance.exists() {
         let text = std::fs::read_to_string(&provenance).map_err(|e| ProbeError::Input {

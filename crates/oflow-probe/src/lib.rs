@@ -8,7 +8,7 @@
 //! them: if the probe's R² is low, no policy on these latents will find the object.
 //!
 //! [`ridge`] is the estimator on plain arrays (dual form, one eigendecomposition for every λ);
-//! [`probe`] joins a LeRobot dataset that records `observation.environment_state` with a
+//! [`probe`](mod@probe) joins a LeRobot dataset that records `observation.environment_state` with a
 //! latent cache made from it. What it does not do: encode images, or train anything that a
 //! policy uses.
 //!

@@ -88,13 +88,14 @@ impl Options {
         }
     }
 
-    /// A phase name, marked when it evaluates the validation range (so both ranges resume
-    /// independently).
+    /// A phase name marked with its seed range, so both ranges resume independently and a
+    /// run folder from before the test range existed re-evaluates rather than reusing
+    /// results of other seeds.
     fn phase(&self, name: &str) -> String {
         if self.validation {
             format!("{name} (validation seeds)")
         } else {
-            name.to_string()
+            format!("{name} (test seeds)")
         }
     }
 }
@@ -903,6 +904,26 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
         }
         md.push('\n');
     }
+    md.push_str("\nPer task (only `oflow` / only the baseline, p):\n\n| baseline |");
+    for t in TASKS {
+        md.push_str(&format!(" {t} |"));
+    }
+    md.push_str("\n|---|");
+    md.push_str(&"---|".repeat(TASKS.len()));
+    md.push('\n');
+    for other in BASELINES {
+        md.push_str(&format!("| {other} |"));
+        for t in TASKS {
+            let v = &results["paired"][other]["tasks"][t];
+            md.push_str(&format!(
+                " {} / {} ({:.2}) |",
+                v["oflow_only"],
+                v["other_only"],
+                v["mcnemar_p"].as_f64().unwrap_or(f64::NAN)
+            ));
+        }
+        md.push('\n');
+    }
     let cp = |v: &str| &results["variants"][v]["tasks"]["conveyor-pick"];
     let (a, b) = (cp("oflow"), cp("no-foresight"));
     let gap = 100.0 * (a["success"].as_f64().unwrap_or(0.0) - b["success"].as_f64().unwrap_or(0.0));
@@ -1180,6 +1201,86 @@ mod tests {
         assert!((all["mcnemar_p"].as_f64().unwrap() - 2.0 / 1024.0).abs() < 1e-12);
         let err = compare(&dir, "no-oa", &[None], &TASKS).unwrap_err();
         assert!(err.to_string().contains("different seeds"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The whole report from a run folder's files: results.json carries the keys and
+    /// the paired section, report.md the tables, and a missing per-episode record is named.
+    #[test]
+    fn the_report_is_written_from_the_run_folder() {
+        let dir = std::env::temp_dir().join(format!("oflow-report-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for sub in ["eval", "figures", "variants/oflow", "timing-no-precompute"] {
+            std::fs::create_dir_all(dir.join(sub)).unwrap();
+        }
+        let seeds: Vec<u64> = (30000..30004).collect();
+        let eval = |wins: [bool; 4]| {
+            let ok = wins.iter().filter(|w| **w).count();
+            let tasks: serde_json::Map<String, Value> = TASKS
+                .iter()
+                .map(|t| {
+                    let r = json!({"success": ok as f64 / 4.0, "ci95": [0.1, 0.9], "episodes": 4,
+                                   "seeds": seeds, "outcomes": wins});
+                    (t.to_string(), r)
+                })
+                .collect();
+            json!({"tasks": tasks, "latency": {"mean_batch": 4.0, "per_call_ms": {"total": 1.0}}})
+        };
+        for (v, wins) in [
+            ("oflow", [true, true, true, false]),
+            ("no-foresight", [true, false, false, false]),
+            ("no-oa", [true, true, true, false]),
+            ("plain", [false, true, true, false]),
+            ("expert", [true; 4]),
+        ] {
+            std::fs::write(dir.join(format!("eval/{v}.json")), eval(wins).to_string()).unwrap();
+        }
+        let timing = json!({"ms_per_step": 10.0, "precompute_s": 1.0, "steps": 100});
+        for f in [
+            "variants/oflow/timing.json",
+            "timing-no-precompute/timing.json",
+        ] {
+            std::fs::write(dir.join(f), timing.to_string()).unwrap();
+        }
+        let probe = json!({"encoder": "pixel-patch", "features": 8, "tasks": [
+            {"task": "reach", "quantities": [{"quantity": "goal", "test_r2": 0.25, "val_r2": 0.5}]}
+        ]});
+        std::fs::write(dir.join("probe.json"), probe.to_string()).unwrap();
+        let o = Options {
+            run_dir: dir.clone(),
+            robustness: false,
+            episodes: 4,
+            validation: false,
+        };
+        let timings = BTreeMap::from([("train".to_string(), 60.0)]);
+        report(&dir, &o, &timings, 60.0).unwrap();
+        let results = read_json(&dir.join("results.json")).unwrap();
+        assert_eq!(results["seed_range"], "test");
+        assert_eq!(results["variants"]["oflow"]["tasks"]["push"]["episodes"], 4);
+        assert_eq!(results["variants"]["oflow"]["mean"], 0.75);
+        let nf = &results["paired"]["no-foresight"]["overall"];
+        assert_eq!(
+            (&nf["oflow_only"], &nf["other_only"]),
+            (&json!(10), &json!(0))
+        );
+        let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+        for needle in [
+            "test seeds from 30000",
+            "| no-foresight | 10 / 0 | 0.002 |",
+            "| reach | goal | 0.25 | 0.50 |",
+            "`plain` ≥ 80 % mean",
+        ] {
+            assert!(md.contains(needle), "{needle:?} missing from:\n{md}");
+        }
+        assert!(dir.join("figures/success.png").exists());
+        // An evaluation file without per-episode outcomes cannot be paired: named.
+        std::fs::write(
+            dir.join("eval/plain.json"),
+            json!({"tasks": {}}).to_string(),
+        )
+        .unwrap();
+        let err = report(&dir, &o, &timings, 60.0).unwrap_err().to_string();
+        assert!(err.contains("plain.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -199,28 +199,50 @@ impl AsyncWrite for ClientStream {
     }
 }
 
-/// After our close frame has been sent: read and discard until the client's close frame, EOF
-/// or a bound, then shut our side down (FIN), so that nothing unread is left to cause a reset.
-pub(crate) async fn drain(stream: &mut ClientStream, linger: Linger) -> LingerEnd {
+impl LingerEnd {
+    /// Whether the client finished its side (close frame or EOF): nothing was left unread,
+    /// so no reset.
+    pub fn is_clean(self) -> bool {
+        matches!(self, LingerEnd::ClientClosed | LingerEnd::Eof)
+    }
+}
+
+/// Read and discard from `stream` until `done(stream)`, EOF, or a bound of `linger`.
+async fn discard<S: AsyncRead + Unpin>(
+    stream: &mut S,
+    linger: Linger,
+    done: impl Fn(&S) -> bool,
+) -> LingerEnd {
     let deadline = tokio::time::Instant::now() + linger.time;
     let mut buf = vec![0u8; 64 << 10];
     let mut read = 0u64;
-    let end = loop {
-        if stream.tracker.close_seen() {
-            break LingerEnd::ClientClosed;
+    loop {
+        if done(stream) {
+            return LingerEnd::ClientClosed;
         }
         if read >= linger.bytes {
-            break LingerEnd::ByteBound;
+            return LingerEnd::ByteBound;
         }
         let want = buf.len().min((linger.bytes - read) as usize);
         match tokio::time::timeout_at(deadline, stream.read(&mut buf[..want])).await {
-            Err(_) => break LingerEnd::TimeBound,
-            Ok(Ok(0)) => break LingerEnd::Eof,
+            Err(_) => return LingerEnd::TimeBound,
+            Ok(Ok(0)) => return LingerEnd::Eof,
             Ok(Ok(n)) => read += n as u64,
-            Ok(Err(_)) => break LingerEnd::ReadError,
+            Ok(Err(_)) => return LingerEnd::ReadError,
         }
-    };
+    }
+}
+
+/// Shut our side down (FIN), within a second.
+async fn shutdown<S: AsyncWrite + Unpin>(stream: &mut S) {
     let _ = tokio::time::timeout(Duration::from_secs(1), stream.shutdown()).await;
+}
+
+/// After our close frame has been sent: read and discard until the client's close frame, EOF
+/// or a bound, then shut our side down (FIN), so that nothing unread is left to cause a reset.
+pub(crate) async fn drain(stream: &mut ClientStream, linger: Linger) -> LingerEnd {
+    let end = discard(stream, linger, |s| s.tracker.close_seen()).await;
+    shutdown(stream).await;
     end
 }
 
@@ -231,21 +253,8 @@ pub(crate) async fn drain_http<S: AsyncRead + AsyncWrite + Unpin>(
     stream: &mut S,
     linger: Linger,
 ) -> LingerEnd {
-    let _ = tokio::time::timeout(Duration::from_secs(1), stream.shutdown()).await;
-    let deadline = tokio::time::Instant::now() + linger.time;
-    let mut buf = vec![0u8; 16 << 10];
-    let mut read = 0u64;
-    loop {
-        if read >= linger.bytes {
-            return LingerEnd::ByteBound;
-        }
-        match tokio::time::timeout_at(deadline, stream.read(&mut buf)).await {
-            Err(_) => return LingerEnd::TimeBound,
-            Ok(Ok(0)) => return LingerEnd::Eof,
-            Ok(Ok(n)) => read += n as u64,
-            Ok(Err(_)) => return LingerEnd::ReadError,
-        }
-    }
+    shutdown(stream).await;
+    discard(stream, linger, |_| false).await
 }
 
 #[cfg(test)]

@@ -363,8 +363,22 @@ async fn close_and_drain(
         Ok(Ok(())) => closing::drain(ws.get_mut(), shared.linger).await,
         _ => LingerEnd::ReadError,
     };
-    if !matches!(end, LingerEnd::ClientClosed | LingerEnd::Eof) {
-        shared.counters.cut_closes.fetch_add(1, Ordering::Relaxed);
+    shared.count_close(end);
+}
+
+/// After a websocket-layer error: close with its code (and drain) when it has one.
+async fn close_after_error(ws: WebSocketStream<ClientStream>, error: &WsError, shared: &Shared) {
+    if let Some((code, reason)) = close_for(error) {
+        close_and_drain(ws, code, &reason, shared).await;
+    }
+}
+
+impl Shared {
+    /// Count a server-initiated close whose drain did not end cleanly.
+    fn count_close(&self, end: LingerEnd) {
+        if !end.is_clean() {
+            self.counters.cut_closes.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -392,9 +406,7 @@ async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch:
     if let Some(message) = unauthorized(&head, shared.api_key.as_deref()) {
         shared.counters.unauthorized.fetch_add(1, Ordering::Relaxed);
         let end = refuse_http(&mut stream, "401 Unauthorized", message, shared.linger).await;
-        if !matches!(end, LingerEnd::Eof) {
-            shared.counters.cut_closes.fetch_add(1, Ordering::Relaxed);
-        }
+        shared.count_close(end);
         return;
     }
     let stream = ClientStream::new(head, stream);
@@ -418,12 +430,7 @@ async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch:
             None => tokio::select! {
                 m = ws.next() => match m {
                     Some(Ok(m)) => m,
-                    Some(Err(e)) => {
-                        if let Some((code, reason)) = close_for(&e) {
-                            close_and_drain(ws, code, &reason, &shared).await;
-                        }
-                        return;
-                    }
+                    Some(Err(e)) => return close_after_error(ws, &e, &shared).await,
                     None => return,
                 },
                 _ = stop.changed() => {
@@ -436,12 +443,7 @@ async fn connection(mut stream: TcpStream, shared: Arc<Shared>, mut stop: watch:
             Message::Binary(bytes) => match answer(&bytes, &shared, &mut ws, &mut pending).await {
                 Answer::Reply(reply) => reply,
                 Answer::ClientGone => return finish_client_close(ws, &shared).await,
-                Answer::Failed(e) => {
-                    if let Some((code, reason)) = close_for(&e) {
-                        close_and_drain(ws, code, &reason, &shared).await;
-                    }
-                    return;
-                }
+                Answer::Failed(e) => return close_after_error(ws, &e, &shared).await,
             },
             Message::Text(_) => Message::Text(
                 "oflow serve: expected a binary msgpack observation, got a text frame".into(),

@@ -648,33 +648,65 @@ fn outcomes(e: &Value, task: &str, file: &Path) -> Result<(Vec<u64>, Vec<bool>)>
     }
 }
 
-/// Outcomes of `variant` (perturbation `axis`, if any) over `tasks`, concatenated in order.
-fn variant_outcomes(
-    eval_dir: &Path,
-    variant: &str,
-    axis: Option<&str>,
-    tasks: &[&str],
-) -> Result<(Vec<u64>, Vec<bool>)> {
-    let file = match axis {
-        Some(p) => eval_dir.join(format!("{variant}--{p}.json")),
-        None => eval_dir.join(format!("{variant}.json")),
-    };
-    let e = read_json(&file)?;
-    let (mut seeds, mut wins) = (Vec::new(), Vec::new());
-    for t in tasks {
-        let (s, w) = outcomes(&e, t, &file)?;
-        seeds.extend(s);
-        wins.extend(w);
+/// A run's `oflow eval --json` files (`<variant>.json`, `<variant>--<axis>.json`), each read
+/// once and shared by the success tables and the paired comparisons.
+struct Evals {
+    files: BTreeMap<String, (PathBuf, Value)>,
+}
+
+impl Evals {
+    fn file_name(variant: &str, axis: Option<&str>) -> String {
+        match axis {
+            Some(p) => format!("{variant}--{p}.json"),
+            None => format!("{variant}.json"),
+        }
     }
-    Ok((seeds, wins))
+
+    /// Read every file of `variants`, unperturbed and under each of `axes`.
+    fn load(eval_dir: &Path, variants: &[&str], axes: &[&str]) -> Result<Self> {
+        let mut files = BTreeMap::new();
+        for v in variants {
+            let names = std::iter::once(None).chain(axes.iter().map(|p| Some(*p)));
+            for axis in names {
+                let name = Self::file_name(v, axis);
+                let path = eval_dir.join(&name);
+                let value = read_json(&path)?;
+                files.insert(name, (path, value));
+            }
+        }
+        Ok(Self { files })
+    }
+
+    /// The file of `variant` under `axis`, with its path for error messages.
+    fn get(&self, variant: &str, axis: Option<&str>) -> (&Path, &Value) {
+        let (path, value) = &self.files[&Self::file_name(variant, axis)];
+        (path, value)
+    }
+
+    /// Outcomes of `variant` (perturbation `axis`, if any) over `tasks`, concatenated in order.
+    fn outcomes(
+        &self,
+        variant: &str,
+        axis: Option<&str>,
+        tasks: &[&str],
+    ) -> Result<(Vec<u64>, Vec<bool>)> {
+        let (file, e) = self.get(variant, axis);
+        let (mut seeds, mut wins) = (Vec::new(), Vec::new());
+        for t in tasks {
+            let (s, w) = outcomes(e, t, file)?;
+            seeds.extend(s);
+            wins.extend(w);
+        }
+        Ok((seeds, wins))
+    }
 }
 
 /// `oflow` against `other` on the same episodes: counts and exact McNemar p.
-fn compare(eval_dir: &Path, other: &str, axes: &[Option<&str>], tasks: &[&str]) -> Result<Value> {
+fn compare(evals: &Evals, other: &str, axes: &[Option<&str>], tasks: &[&str]) -> Result<Value> {
     let (mut a, mut b) = (Vec::new(), Vec::new());
     for axis in axes {
-        let (sa, wa) = variant_outcomes(eval_dir, "oflow", *axis, tasks)?;
-        let (sb, wb) = variant_outcomes(eval_dir, other, *axis, tasks)?;
+        let (sa, wa) = evals.outcomes("oflow", *axis, tasks)?;
+        let (sb, wb) = evals.outcomes(other, *axis, tasks)?;
         if sa != sb {
             bail!(
                 "oflow and {other} were evaluated on different seeds ({axis:?}): they cannot be paired"
@@ -693,26 +725,26 @@ fn compare(eval_dir: &Path, other: &str, axes: &[Option<&str>], tasks: &[&str]) 
 
 /// The `paired` section of results.json: `oflow` against every baseline, overall and per task,
 /// unperturbed and (with `--robustness`) per axis and pooled over the non-language axes.
-fn paired_section(eval_dir: &Path, o: &Options) -> Result<Value> {
+fn paired_section(evals: &Evals, o: &Options) -> Result<Value> {
     let mut out = serde_json::Map::new();
     for other in BASELINES {
         let mut entry = serde_json::Map::new();
-        entry.insert("overall".into(), compare(eval_dir, other, &[None], &TASKS)?);
+        entry.insert("overall".into(), compare(evals, other, &[None], &TASKS)?);
         let mut per_task = serde_json::Map::new();
         for t in TASKS {
-            per_task.insert(t.into(), compare(eval_dir, other, &[None], &[t])?);
+            per_task.insert(t.into(), compare(evals, other, &[None], &[t])?);
         }
         entry.insert("tasks".into(), Value::Object(per_task));
         if o.robustness {
             let mut axes = serde_json::Map::new();
             for p in PERTURBATIONS {
-                axes.insert(p.into(), compare(eval_dir, other, &[Some(p)], &TASKS)?);
+                axes.insert(p.into(), compare(evals, other, &[Some(p)], &TASKS)?);
             }
             entry.insert("perturbations".into(), Value::Object(axes));
             let pooled: Vec<Option<&str>> = NON_LANGUAGE.iter().map(|p| Some(*p)).collect();
             entry.insert(
                 "non_language_pooled".into(),
-                compare(eval_dir, other, &pooled, &TASKS)?,
+                compare(evals, other, &pooled, &TASKS)?,
             );
         }
         out.insert(other.into(), Value::Object(entry));
@@ -756,17 +788,18 @@ fn paired_cells(v: &Value) -> String {
 
 fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) -> Result<()> {
     let eval_dir = dir.join(o.tagged("eval"));
+    let axes: &[&str] = if o.robustness { &PERTURBATIONS } else { &[] };
+    let evals = Evals::load(&eval_dir, &VARIANTS, axes)?;
     let mut variants = serde_json::Map::new();
     let mut latency = serde_json::Map::new();
     for v in VARIANTS {
-        let e = read_json(&eval_dir.join(format!("{v}.json")))?;
-        let mut entry = task_table(&e);
+        let (_, e) = evals.get(v, None);
+        let mut entry = task_table(e);
         latency.insert(v.into(), e["latency"].clone());
         if o.robustness {
             let mut per = serde_json::Map::new();
             for p in PERTURBATIONS {
-                let pe = read_json(&eval_dir.join(format!("{v}--{p}.json")))?;
-                per.insert(p.into(), task_table(&pe));
+                per.insert(p.into(), task_table(evals.get(v, Some(p)).1));
             }
             entry["perturbations"] = Value::Object(per);
         }
@@ -782,7 +815,7 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
     let pre_s = with["precompute_s"].as_f64().unwrap_or(0.0);
     let steps = with["steps"].as_f64().unwrap_or(0.0);
     let speedup = (steps * off_ms / 1e3) / (pre_s + steps * on_ms / 1e3);
-    let paired = paired_section(&eval_dir, o)?;
+    let paired = paired_section(&evals, o)?;
     let results = json!({
         "variants": variants,
         "expert": expert,
@@ -1183,9 +1216,10 @@ mod tests {
         write_eval(&dir, "oflow", &seeds, &[true, true, false, true]);
         write_eval(&dir, "plain", &seeds, &[false, true, false, false]);
         write_eval(&dir, "no-oa", &[1, 2, 3, 4], &[true; 4]);
+        let evals = Evals::load(&dir, &["oflow", "plain", "no-oa"], &[]).unwrap();
         // Per task: 2 episodes only oflow solved, 0 only plain, 1 both, 1 neither; over the
         // five tasks 10 against 0, p = 2 / 2^10.
-        let one = compare(&dir, "plain", &[None], &["push"]).unwrap();
+        let one = compare(&evals, "plain", &[None], &["push"]).unwrap();
         assert_eq!(
             (
                 &one["oflow_only"],
@@ -1196,10 +1230,10 @@ mod tests {
             (&json!(2), &json!(0), &json!(1), &json!(1))
         );
         assert_eq!(one["mcnemar_p"], json!(0.5));
-        let all = compare(&dir, "plain", &[None], &TASKS).unwrap();
+        let all = compare(&evals, "plain", &[None], &TASKS).unwrap();
         assert_eq!(all["episodes"], json!(20));
         assert!((all["mcnemar_p"].as_f64().unwrap() - 2.0 / 1024.0).abs() < 1e-12);
-        let err = compare(&dir, "no-oa", &[None], &TASKS).unwrap_err();
+        let err = compare(&evals, "no-oa", &[None], &TASKS).unwrap_err();
         assert!(err.to_string().contains("different seeds"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -3,14 +3,13 @@
 //! the expert's, in the data's units, steps past an episode's end left out. Overfitting shows
 //! here before closed loop: a policy that fits its training frames but not these will not act.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use oflow_data::{ACTION_KEY, LeRobotDataset, action_chunk};
 use oflow_encoder::RgbRef;
-use oflow_policy::{LoadOptions, Policy, PolicyInput};
+use oflow_policy::PolicyInput;
 use serde_json::json;
 
 #[derive(Args)]
@@ -55,16 +54,9 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
     if args.stride == 0 || args.batch == 0 {
         bail!("--stride and --batch must be at least 1");
     }
-    let device = oflow_core::device::parse_device(&args.device)?;
-    let policy = Policy::load(
-        &args.policy,
-        &LoadOptions {
-            encoder_weights: args.encoder_weights.clone(),
-            expect_foresight: None,
-        },
-        &device,
-    )
-    .with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    let policy =
+        crate::policy_cmd::load_policy(&args.policy, args.encoder_weights.clone(), &args.device)
+            .with_context(|| format!("loading the policy {}", args.policy.display()))?;
     let dataset = LeRobotDataset::open(&args.dataset)?;
     let state_key = policy.spec().observation.state_key();
     if !dataset.features().contains_key(state_key) {
@@ -80,10 +72,14 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
             args.dataset.display()
         ),
     };
-    let tasks = oflow_probe::probe::episode_tasks(&dataset)?;
+    let groups = oflow_probe::probe::episodes_by_task(&dataset)?;
+    // Episodes are visited in dataset order; each adds to its task's sums.
+    let mut group_of = vec![0; dataset.num_episodes()];
+    for (g, (_, positions)) in groups.iter().enumerate() {
+        positions.iter().for_each(|&p| group_of[p] = g);
+    }
     let (horizon, dim) = (policy.horizon(), policy.action_dim());
-    let mut per_task: BTreeMap<String, Errors> = BTreeMap::new();
-    let mut order: Vec<String> = Vec::new();
+    let mut per_task: Vec<Errors> = groups.iter().map(|_| Errors::default()).collect();
     let bar = crate::progress(dataset.num_episodes() as u64, "open-loop");
     let mut call = 0u64;
     for (position, meta) in dataset.episodes().iter().enumerate() {
@@ -100,10 +96,6 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
                 policy.state_dim(),
                 dim
             );
-        }
-        let task = tasks.get(&meta.index).cloned().unwrap_or_default();
-        if !per_task.contains_key(&task) {
-            order.push(task.clone());
         }
         let instruction = meta.tasks.first().cloned().unwrap_or_default();
         let frames: Vec<usize> = (0..episode.length).step_by(args.stride).collect();
@@ -127,7 +119,7 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
                 .collect();
             let out = policy.infer(&inputs, args.seed ^ (call << 20))?;
             call += 1;
-            let errors = per_task.entry(task.clone()).or_default();
+            let errors = &mut per_task[group_of[position]];
             for (&f, predicted) in group.iter().zip(&out.actions) {
                 let truth = action_chunk(actions, f, horizon);
                 errors.frames += 1;
@@ -152,8 +144,7 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
     bar.finish_and_clear();
     let mut report = serde_json::Map::new();
     let mut total = Errors::default();
-    for task in &order {
-        let e = &per_task[task];
+    for ((task, _), e) in groups.iter().zip(&per_task) {
         report.insert(
             task.clone(),
             json!({"frames": e.frames, "first_action_mse": e.first_sq / e.first_n.max(1) as f64,
@@ -178,7 +169,7 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        for task in &order {
+        for (task, _) in &groups {
             let r = &summary["tasks"][task];
             eprintln!(
                 "{task:<14} first action MSE {:.4}, chunk MSE {:.4} over {} frames",

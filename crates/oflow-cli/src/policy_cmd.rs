@@ -167,11 +167,7 @@ fn data_paths(
 pub fn train(args: TrainPolicyArgs) -> Result<()> {
     let mut config = PolicyRunConfig::load(&args.config)?;
     if let Some(o) = &args.observation {
-        config.policy.observation = match o.as_str() {
-            "camera" => ObservationSource::Camera,
-            "environment-state" => ObservationSource::EnvironmentState,
-            other => bail!("--observation {other}: expected camera or environment-state"),
-        };
+        config.policy.observation = o.parse().with_context(|| format!("--observation {o}"))?;
     }
     if let Some(v) = &args.variant {
         config.policy.variant = v.parse()?;
@@ -402,6 +398,21 @@ pub struct EvalArgs {
     device: String,
 }
 
+/// A policy file for inference (eval, open-loop, serve) on a `--device`, with the DINOv2 weights
+/// optionally redirected.
+pub(crate) fn load_policy(
+    path: &Path,
+    encoder_weights: Option<PathBuf>,
+    device: &str,
+) -> Result<Policy> {
+    let device = oflow_core::device::parse_device(device)?;
+    let options = LoadOptions {
+        encoder_weights,
+        expect_foresight: None,
+    };
+    Ok(Policy::load(path, &options, &device)?)
+}
+
 /// Mean per-call latency over a run.
 #[derive(Default)]
 struct LatencyMean {
@@ -433,15 +444,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     if args.gifs > 0 && args.gif_dir.is_none() {
         bail!("--gifs {} needs --gif-dir DIR", args.gifs);
     }
-    let device = oflow_core::device::parse_device(&args.device)?;
-    let policy = Policy::load(
-        &args.policy,
-        &LoadOptions {
-            encoder_weights: args.encoder_weights.clone(),
-            expect_foresight: None,
-        },
-        &device,
-    )?;
+    let policy = load_policy(&args.policy, args.encoder_weights.clone(), &args.device)?;
     // The privileged diagnostic reads the simulator's environment state instead of the robot
     // state (and masks the image); it is evaluated the same way and labeled in the report.
     let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
@@ -503,9 +506,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 break;
             }
             let observations: Vec<_> = active.iter().map(|&i| envs[i].observation()).collect();
+            // Only the privileged diagnostic reads the environment state.
             let env_states: Vec<_> = active
                 .iter()
-                .map(|&i| envs[i].environment_state())
+                .map(|&i| privileged.then(|| envs[i].environment_state()))
                 .collect();
             let inputs: Vec<PolicyInput<'_>> = observations
                 .iter()
@@ -516,7 +520,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                         height: o.image.height,
                         data: &o.image.rgb,
                     },
-                    state: if privileged { e } else { &o.state },
+                    state: e.as_ref().map_or(&o.state[..], |e| &e[..]),
                     instruction: &o.instruction,
                 })
                 .collect();

@@ -6,7 +6,6 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use oflow_policy::{LoadOptions, Policy};
 use oflow_server::{Batching, KeyMap, PolicyBackend, ServerConfig};
 
 #[derive(Args)]
@@ -59,16 +58,9 @@ pub fn run(args: ServeArgs) -> Result<()> {
     if !(args.batch_window_ms.is_finite() && args.batch_window_ms >= 0.0) {
         bail!("--batch-window-ms must be a non-negative number of milliseconds");
     }
-    let device = oflow_core::device::parse_device(&args.device)?;
-    let policy = Policy::load(
-        &args.policy,
-        &LoadOptions {
-            encoder_weights: args.encoder_weights.clone(),
-            expect_foresight: None,
-        },
-        &device,
-    )
-    .with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    let policy =
+        crate::policy_cmd::load_policy(&args.policy, args.encoder_weights.clone(), &args.device)
+            .with_context(|| format!("loading the policy {}", args.policy.display()))?;
     let summary_line = format!(
         "{} policy: {} steps x {} actions, state {}, image {}",
         policy.spec().variant.name(),

@@ -81,6 +81,12 @@ pub enum ObservationSource {
 }
 
 impl ObservationSource {
+    /// Every source.
+    pub const ALL: [ObservationSource; 2] = [
+        ObservationSource::Camera,
+        ObservationSource::EnvironmentState,
+    ];
+
     /// The dataset feature the state input comes from.
     pub fn state_key(&self) -> &'static str {
         match self {
@@ -95,6 +101,20 @@ impl ObservationSource {
             ObservationSource::Camera => "camera",
             ObservationSource::EnvironmentState => "environment-state",
         }
+    }
+}
+
+impl std::str::FromStr for ObservationSource {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        ObservationSource::ALL
+            .into_iter()
+            .find(|o| o.name() == s)
+            .ok_or_else(|| {
+                PolicyError::Config(format!(
+                    "unknown observation '{s}': expected camera or environment-state"
+                ))
+            })
     }
 }
 

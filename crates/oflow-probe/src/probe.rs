@@ -148,6 +148,24 @@ pub fn episode_tasks(dataset: &LeRobotDataset) -> Result<BTreeMap<usize, String>
         .collect())
 }
 
+/// The dataset's episodes grouped by task ([`episode_tasks`]): each task with the positions
+/// (in [`LeRobotDataset::episodes`]) of its episodes, tasks in order of first appearance.
+///
+/// # Errors
+/// As [`episode_tasks`].
+pub fn episodes_by_task(dataset: &LeRobotDataset) -> Result<Vec<(String, Vec<usize>)>, ProbeError> {
+    let tasks = episode_tasks(dataset)?;
+    let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+    for (position, meta) in dataset.episodes().iter().enumerate() {
+        let task = tasks.get(&meta.index).cloned().unwrap_or_default();
+        match groups.iter_mut().find(|(t, _)| *t == task) {
+            Some((_, positions)) => positions.push(position),
+            None => groups.push((task, vec![position])),
+        }
+    }
+    Ok(groups)
+}
+
 /// Probe the latents of `cache` (made from `dataset`) for every quantity of every task.
 ///
 /// # Errors
@@ -197,19 +215,8 @@ pub fn probe(
     } else {
         options.lambdas.clone()
     };
-    let tasks = episode_tasks(dataset)?;
-    let mut order: Vec<String> = Vec::new();
-    let mut by_task: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-    for (position, meta) in dataset.episodes().iter().enumerate() {
-        let task = tasks.get(&meta.index).cloned().unwrap_or_default();
-        if !by_task.contains_key(&task) {
-            order.push(task.clone());
-        }
-        by_task.entry(task).or_default().push(position);
-    }
     let mut report = Vec::new();
-    for task in order {
-        let positions = &by_task[&task];
+    for (task, positions) in episodes_by_task(dataset)? {
         let n = positions.len();
         if n < 3 {
             return Err(ProbeError::Shape(format!(

@@ -610,6 +610,12 @@ fn a_plain_policy_needs_only_the_encoder() {
 #[test]
 fn the_privileged_state_policy_ignores_images_and_needs_the_column() {
     use oflow_policy::ObservationSource;
+    // The policy crate knows no datasets, so it spells the LeRobot keys itself: they must agree.
+    assert_eq!(ObservationSource::Camera.state_key(), oflow_data::STATE_KEY);
+    assert_eq!(
+        ObservationSource::EnvironmentState.state_key(),
+        oflow_data::ENV_STATE_KEY
+    );
     let tmp = tempfile::tempdir().unwrap();
     let mut c = config(Variant::Plain, 3);
     c.policy.observation = ObservationSource::EnvironmentState;

@@ -74,3 +74,64 @@ fn stage2_configs_parse_and_fit_their_variants() {
         model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
     }
 }
+
+#[test]
+fn stage0_configs_parse_and_describe_a_dinov2() {
+    use oflow_trainer::stage0::{EncoderArch, EncoderTrainSettings, MaskedImageModelling};
+    for file in ["tiny-encoder.toml", "encoder.toml"] {
+        let model: EncoderArch = section(file, "model");
+        let dinov2 = model.dinov2().unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert_eq!(
+            dinov2.trained_grid(),
+            8,
+            "{file}: 112-px frames in 14-px patches"
+        );
+        let train: EncoderTrainSettings = section(file, "train");
+        assert!(train.steps > 0 && train.batch_size > 0, "{file}");
+        let objective: MaskedImageModelling = section(file, "objective");
+        assert!((0.0..1.0).contains(&objective.mask_ratio), "{file}");
+    }
+}
+
+/// The SHA-256 of `configs/encoders/sim-mim/model.safetensors`, also stated in
+/// docs/ENCODER.md. Retraining the encoder (e.g. after a renderer change) changes both.
+const SHIPPED_ENCODER_SHA256: &str =
+    "9e93467ba8c2ad308281ab30e6b6357bca7cf70786e8046927f5d9dd2a1ded52";
+
+#[test]
+fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
+    use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let weights = root.join("configs/encoders/sim-mim/model.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    assert!(bytes.len() <= 20 << 20, "{} bytes: over 20 MB", bytes.len());
+    let sha = oflow_core::artifact::sha256_bytes(&bytes);
+    assert_eq!(
+        sha,
+        SHIPPED_ENCODER_SHA256,
+        "{} changed: retrain it with the command in docs/ENCODER.md and update its hash there and here",
+        weights.display()
+    );
+    let doc = std::fs::read_to_string(root.join("docs/ENCODER.md")).unwrap();
+    assert!(
+        doc.contains(&sha),
+        "docs/ENCODER.md does not state the SHA-256 {sha}"
+    );
+    // Through the same [encoder] path as DINOv2-B: 112-px frames give 8x8 tokens of width 64.
+    let spec = EncoderSpec::from_file(&root.join("configs/encoders/sim-mim.toml")).unwrap();
+    let device = Device::flex();
+    let encoder = ImageEncoder::from_spec(&spec, &device).unwrap();
+    let frame = vec![120u8; 112 * 112 * 3];
+    let pixels = encoder
+        .pixels(
+            &[RgbRef {
+                width: 112,
+                height: 112,
+                data: &frame,
+            }],
+            &device,
+        )
+        .unwrap();
+    let tokens = encoder.patch_tokens(pixels).unwrap();
+    assert_eq!(tokens.dims(), [1, 64, 64]);
+}

@@ -47,14 +47,13 @@ fn s(p: &Path) -> &str {
 
 /// Stage I, a plain base and `variant` fine-tuned from it; returns the policy file.
 fn pipeline(dir: &Path, stage1: &str, variant: &str) -> std::path::PathBuf {
+    pipeline_on(dir, &config(stage1), variant)
+}
+
+/// [`pipeline`] with the stage-I config at a full path.
+fn pipeline_on(dir: &Path, stage1: &str, variant: &str) -> std::path::PathBuf {
     let fs = dir.join("foresight");
-    ok(&[
-        "train-foresight",
-        "--config",
-        &config(stage1),
-        "--run-dir",
-        s(&fs),
-    ]);
+    ok(&["train-foresight", "--config", stage1, "--run-dir", s(&fs)]);
     let foresight = fs.join("foresight.safetensors");
     let policy = config("tiny-policy.toml");
     ok(&[
@@ -285,4 +284,59 @@ fn tiny_pipeline_runs_on_the_dinov2_fixture() {
             .as_str()
             .is_some_and(|h| h.len() == 64)
     );
+}
+
+#[test]
+fn tiny_pipeline_runs_on_a_stage0_encoder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let stage0 = tmp.path().join("encoder");
+    let args = [
+        "train-encoder",
+        "--config",
+        &config("tiny-encoder.toml"),
+        "--run-dir",
+        s(&stage0),
+    ];
+    ok(&args);
+    for file in [
+        "encoder/config.json",
+        "encoder/model.safetensors",
+        "encoder.toml",
+        "metrics.jsonl",
+        "loss.png",
+        "config.toml",
+    ] {
+        assert!(stage0.join(file).is_file(), "{file} missing");
+    }
+    assert_eq!(
+        std::fs::read_to_string(stage0.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        4
+    );
+    let e = failure(&args);
+    assert!(e.contains("--resume"), "{e}");
+    // Stage I and II on the trained folder, through the same [encoder] table a user writes.
+    let stage1 = std::fs::read_to_string(config("tiny-dinov2.toml"))
+        .unwrap()
+        .replace(
+            "sim = { tasks = [\"reach\", \"conveyor-pick\"], episodes = 3, seed = 0, image_size = 112 }",
+            &format!("dataset = {:?}", s(&stage0.join("data"))),
+        )
+        .replace(
+            "weights = \"../tests/fixtures/dinov2/registers-tiny\"",
+            &format!("weights = {:?}", s(&stage0.join("encoder"))),
+        );
+    assert!(stage1.contains("dataset =") && stage1.contains("/encoder\""));
+    let stage1_path = tmp.path().join("stage1.toml");
+    std::fs::write(&stage1_path, stage1).unwrap();
+    let policy = pipeline_on(&tmp.path().join("run"), s(&stage1_path), "oflow");
+    let report = eval(&policy, "reach", "1", &[]);
+    assert_eq!(report["episodes"], 1);
+    let bytes = std::fs::read(&policy).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let metadata = header.metadata().clone().unwrap();
+    let encoder: Value = serde_json::from_str(&metadata["oflow.encoder"]).unwrap();
+    assert_eq!(encoder["kind"], "dinov2");
 }

@@ -67,6 +67,7 @@ struct Options {
     robustness: bool,
     episodes: usize,
     validation: bool,
+    retrain_encoder: bool,
 }
 
 impl Options {
@@ -106,6 +107,7 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
         robustness: false,
         episodes: 50,
         validation: false,
+        retrain_encoder: false,
     };
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -119,8 +121,9 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
             "--episodes" => o.episodes = value()?.parse().context("--episodes")?,
             "--robustness" => o.robustness = true,
             "--validation" => o.validation = true,
+            "--retrain-encoder" => o.retrain_encoder = true,
             other => bail!(
-                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness, --validation)"
+                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness, --validation, --retrain-encoder)"
             ),
         }
     }
@@ -259,10 +262,9 @@ pub fn run(args: &[String]) -> Result<()> {
     let policy_config = root().join("configs/demo-policy.toml");
 
     let encoder_file = dir.join("encoder.toml");
-    write_encoder_file(&encoder_file)?;
     let data = stage1.join("data");
     let latents = stage1.join("latents");
-    progress.step("data: collect demonstrations and encode them", || {
+    progress.step("data: collect demonstrations", || {
         let (tasks, episodes, seed, size) = demo_data()?;
         run_cmd(
             Command::new(&oflow)
@@ -270,7 +272,37 @@ pub fn run(args: &[String]) -> Result<()> {
                 .args(["--episodes", &episodes, "--seed", &seed, "--size", &size])
                 .arg("--out")
                 .arg(&data),
+        )
+    })?;
+    // Stage 0: the shipped encoder (configs/demo.toml's [encoder]), or with --retrain-encoder
+    // one trained afresh on these frames by configs/encoder.toml; stage I then reads a copy of
+    // configs/demo.toml whose [encoder] names it.
+    let stage1_config = if o.retrain_encoder {
+        let stage0 = dir.join("encoder");
+        progress.step("stage 0: train the encoder", || {
+            let _ = std::fs::remove_dir_all(&stage0);
+            run_cmd(
+                Command::new(&oflow)
+                    .args(["train-encoder", "--config"])
+                    .arg(root().join("configs/encoder.toml"))
+                    .arg("--dataset")
+                    .arg(&data)
+                    .arg("--run-dir")
+                    .arg(&stage0),
+            )
+        })?;
+        let config = dir.join("demo.toml");
+        with_encoder(
+            &root().join("configs/demo.toml"),
+            &stage0.join("encoder.toml"),
+            &config,
         )?;
+        config
+    } else {
+        root().join("configs/demo.toml")
+    };
+    write_encoder_of(&stage1_config, &encoder_file)?;
+    progress.step("data: encode the demonstrations", || {
         encode_dataset(&oflow, &data, &encoder_file, &latents)
     })?;
     // What a linear map can read off the encoder's latents: if the objects' positions are not
@@ -292,7 +324,7 @@ pub fn run(args: &[String]) -> Result<()> {
     progress.step("stage I and the plain base", || {
         let mut fs = Command::new(&oflow);
         fs.args(["train-foresight", "--config"])
-            .arg(root().join("configs/demo.toml"))
+            .arg(&stage1_config)
             .arg("--run-dir")
             .arg(&stage1);
         if stage1.join("trainer_state.json").exists() {
@@ -554,16 +586,52 @@ pub(crate) fn plain_base_cmd(
     cmd
 }
 
-fn write_encoder_file(path: &Path) -> Result<()> {
-    write_encoder_of(&root().join("configs/demo.toml"), path)
+/// The `[encoder]` table of the TOML file `path`, with a relative `weights` made absolute
+/// (relative paths in configs are relative to the file that holds them).
+fn encoder_table(path: &Path) -> Result<toml::Value> {
+    let config: toml::Value = toml::from_str(
+        &std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", path.display()))?;
+    let mut encoder = config
+        .get("encoder")
+        .cloned()
+        .with_context(|| format!("{}: no [encoder] table", path.display()))?;
+    if let Some(w) = encoder.get("weights").and_then(|w| w.as_str())
+        && Path::new(w).is_relative()
+    {
+        let base = path.parent().unwrap_or(Path::new(""));
+        let absolute = base.join(w).to_string_lossy().into_owned();
+        encoder["weights"] = toml::Value::String(absolute);
+    }
+    Ok(encoder)
 }
 
 /// The `[encoder]` section of a stage-I config as its own file (what `encode-dataset` takes).
 pub(crate) fn write_encoder_of(config: &Path, path: &Path) -> Result<()> {
-    let config: toml::Value = toml::from_str(&std::fs::read_to_string(config)?)?;
-    let mut encoder = toml::map::Map::new();
-    encoder.insert("encoder".into(), config["encoder"].clone());
-    std::fs::write(path, toml::to_string(&encoder)?)?;
+    let mut table = toml::map::Map::new();
+    table.insert("encoder".into(), encoder_table(config)?);
+    std::fs::write(path, toml::to_string(&table)?)?;
+    Ok(())
+}
+
+/// `config` (a stage-I config) with its `[encoder]` replaced by the one in `encoder`, written
+/// to `out`; a relative dataset or cache path of `config` is made absolute.
+fn with_encoder(config: &Path, encoder: &Path, out: &Path) -> Result<()> {
+    let mut value: toml::Value = toml::from_str(&std::fs::read_to_string(config)?)?;
+    value["encoder"] = encoder_table(encoder)?;
+    let base = config.parent().unwrap_or(Path::new(""));
+    if let Some(data) = value.get_mut("data").and_then(|d| d.as_table_mut()) {
+        for key in ["dataset", "cache"] {
+            if let Some(p) = data.get(key).and_then(|p| p.as_str())
+                && Path::new(p).is_relative()
+            {
+                let absolute = base.join(p).to_string_lossy().into_owned();
+                data.insert(key.into(), toml::Value::String(absolute));
+            }
+        }
+    }
+    std::fs::write(out, toml::to_string(&value)?)?;
     Ok(())
 }
 
@@ -872,20 +940,34 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
     let mut md = String::new();
     md.push_str("# OFlow demo report\n\n");
     md.push_str(&format!(
-        "Generated by `cargo xtask demo{}` in {:.1} min (wall clock, after compilation). \
+        "Generated by `cargo xtask demo{}{}` in {:.1} min (wall clock, after compilation). \
          Everything below was measured in this run.\n\n",
         if o.robustness { " --robustness" } else { "" },
+        if o.retrain_encoder {
+            " --retrain-encoder"
+        } else {
+            ""
+        },
         total / 60.0
     ));
-    md.push_str(
+    let encoder = read_json(&dir.join("probe.json"))?["encoder"]
+        .as_str()
+        .unwrap_or("?")
+        .to_string();
+    let stage0 = if dir.join("encoder/encoder.toml").exists() {
+        "trained afresh on these demonstrations by stage 0, `configs/encoder.toml`"
+    } else {
+        "the `[encoder]` of `configs/demo.toml`"
+    };
+    md.push_str(&format!(
         "**Setting.** The embedded 2-D simulator, every task, expert demonstrations \
-         (`configs/demo.toml`), the training-free pixel-patch encoder (not DINOv2), the VL \
+         (`configs/demo.toml`), the frozen encoder {encoder} ({stage0}), the VL \
          stand-in (pooled encoder tokens and hashed instruction words: not a language model, \
          so language-perturbation results reflect the stand-in), a 4-block action expert of \
          width 128 (`configs/demo-policy.toml`). The `plain` head is trained first from \
          scratch and every variant is fine-tuned from it for the same number of steps at \
          GR00T's fine-tuning rate; the fine-tuned `plain` is the control for extra training.\n\n",
-    );
+    ));
     md.push_str(&format!(
         "## Success rate (%), {} episodes per task, {} seeds from {}\n\n",
         o.episodes,
@@ -1196,6 +1278,50 @@ pub fn smoke_pipeline(oflow: &Path, dir: &Path, dinov2: bool) -> Result<PathBuf>
 mod tests {
     use super::*;
 
+    #[test]
+    fn a_retrained_encoder_replaces_the_stage1_encoder_with_absolute_paths() {
+        let tmp = std::env::temp_dir().join(format!("oflow-demo-enc-{}", std::process::id()));
+        let (configs, run) = (tmp.join("configs"), tmp.join("run/encoder"));
+        std::fs::create_dir_all(&configs).unwrap();
+        std::fs::create_dir_all(&run).unwrap();
+        let stage1 = configs.join("demo.toml");
+        std::fs::write(
+            &stage1,
+            "[data]\ncache = \"latents\"\nsim = { tasks = [\"reach\"], episodes = 2 }\n\n\
+             [encoder]\nkind = \"pixel-patch\"\npatch = 14\ndim = 16\n\n[model]\nhidden = 8\n",
+        )
+        .unwrap();
+        std::fs::write(
+            run.join("encoder.toml"),
+            "[encoder]\nkind = \"dinov2\"\nweights = \"encoder\"\n\
+             preprocess = { shortest_edge = 0, crop = [0, 0] }\n",
+        )
+        .unwrap();
+        let out = tmp.join("run/demo.toml");
+        with_encoder(&stage1, &run.join("encoder.toml"), &out).unwrap();
+        let v: toml::Value = toml::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(v["encoder"]["kind"].as_str(), Some("dinov2"));
+        assert_eq!(
+            v["encoder"]["weights"].as_str().map(PathBuf::from),
+            Some(run.join("encoder"))
+        );
+        assert_eq!(
+            v["data"]["cache"].as_str().map(PathBuf::from),
+            Some(configs.join("latents"))
+        );
+        assert_eq!(v["model"]["hidden"].as_integer(), Some(8));
+        // The [encoder] file the demo hands to encode-dataset names the same folder.
+        let file = tmp.join("run/encoder-file.toml");
+        write_encoder_of(&out, &file).unwrap();
+        let e: toml::Value = toml::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+        assert_eq!(e["encoder"], v["encoder"]);
+        let err = encoder_table(&configs.join("missing.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("missing.toml"), "{err}");
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+
     fn write_eval(dir: &Path, name: &str, seeds: &[u64], wins: &[bool]) {
         let tasks: serde_json::Map<String, Value> = TASKS
             .iter()
@@ -1285,6 +1411,7 @@ mod tests {
             robustness: false,
             episodes: 4,
             validation: false,
+            retrain_encoder: false,
         };
         let timings = BTreeMap::from([("train".to_string(), 60.0)]);
         report(&dir, &o, &timings, 60.0).unwrap();

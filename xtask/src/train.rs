@@ -1,7 +1,9 @@
+//! `cargo xtask train-encoder --config FILE [--dataset DIR] [--run-dir DIR] [--resume]
+//! [--device D]`,
 //! `cargo xtask train-foresight --config FILE [--run-dir DIR] [--resume] [--device D]` and
 //! `cargo xtask train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH]
 //! [--resume] [--device D]`: build `oflow` (release) and run stage I or II. What they run is
-//! `oflow train-foresight` / `oflow train-policy` with the same arguments: data, latent
+//! `oflow train-encoder` / `oflow train-foresight` / `oflow train-policy` with the same arguments: data, latent
 //! cache, training, the checkpoint and the loss plot all happen there.
 
 use std::process::Command;
@@ -9,6 +11,14 @@ use std::process::Command;
 use anyhow::{Result, bail};
 
 use crate::{cargo, oflow_bin, phase, run_cmd};
+
+pub fn encoder(args: &[String]) -> Result<()> {
+    forward(
+        args,
+        "train-encoder",
+        &["--config", "--dataset", "--run-dir", "--device"],
+    )
+}
 
 pub fn foresight(args: &[String]) -> Result<()> {
     forward(

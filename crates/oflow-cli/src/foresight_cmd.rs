@@ -33,6 +33,30 @@ pub struct SimSource {
     /// Image side in pixels.
     #[serde(default = "default_size")]
     pub image_size: u32,
+    /// Recovery noise in the executed actions (`oflow sim collect --inject-*`; default none).
+    #[serde(default)]
+    pub injection: InjectionSection,
+}
+
+/// `[data.sim] injection = { motion_std, grip_slip }`: see `oflow_sim::Injection`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct InjectionSection {
+    /// Gaussian noise on every executed motion.
+    #[serde(default)]
+    pub motion_std: f32,
+    /// Per-step probability of a premature close near the target.
+    #[serde(default)]
+    pub grip_slip: f32,
+}
+
+impl From<InjectionSection> for oflow_sim::Injection {
+    fn from(s: InjectionSection) -> Self {
+        Self {
+            motion_std: s.motion_std,
+            grip_slip: s.grip_slip,
+        }
+    }
 }
 
 fn default_size() -> u32 {
@@ -225,7 +249,54 @@ fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
             sim.image_size
         );
     }
+    // Datasets from before injection existed were collected without it.
+    let recorded = &meta["injection"];
+    let found = (
+        recorded["motion_std"].as_f64().unwrap_or(0.0) as f32,
+        recorded["grip_slip"].as_f64().unwrap_or(0.0) as f32,
+    );
+    if found != (sim.injection.motion_std, sim.injection.grip_slip) {
+        bail!(
+            "{} was collected with injection motion_std {}, grip_slip {}, but [data.sim] asks for {}, {}: delete it or choose another --run-dir",
+            dir.display(),
+            found.0,
+            found.1,
+            sim.injection.motion_std,
+            sim.injection.grip_slip
+        );
+    }
     Ok(())
+}
+
+/// The simulator dataset `dir` for `[data.sim]`: reused when it was collected with the same
+/// settings, collected otherwise.
+pub(crate) fn collect_or_reuse(dir: &Path, sim: &SimSource) -> Result<PathBuf> {
+    if dir.exists() {
+        check_sim_provenance(dir, sim)?;
+        eprintln!("reusing the simulator dataset {}", dir.display());
+    } else {
+        let tasks = sim
+            .tasks
+            .iter()
+            .map(|t| t.parse())
+            .collect::<Result<Vec<oflow_sim::Task>, _>>()?;
+        let c = crate::sim_cmd::collect_dataset(
+            &tasks,
+            sim.episodes,
+            sim.seed,
+            sim.image_size,
+            sim.injection.into(),
+            dir,
+            false,
+        )?;
+        eprintln!(
+            "collected {} episodes ({} frames) into {}",
+            c.episodes,
+            c.frames,
+            dir.display()
+        );
+    }
+    Ok(dir.to_path_buf())
 }
 
 /// Collect or open the dataset, then open (and check) or build the latent cache.
@@ -237,34 +308,7 @@ fn prepare_cache(
 ) -> Result<LatentCache> {
     let dataset_dir = match (&config.data.dataset, &config.data.sim) {
         (Some(dir), _) => dir.clone(),
-        (None, Some(sim)) => {
-            let dir = run_dir.join("data");
-            if dir.exists() {
-                check_sim_provenance(&dir, sim)?;
-                eprintln!("reusing the simulator dataset {}", dir.display());
-            } else {
-                let tasks = sim
-                    .tasks
-                    .iter()
-                    .map(|t| t.parse())
-                    .collect::<Result<Vec<oflow_sim::Task>, _>>()?;
-                let c = crate::sim_cmd::collect_dataset(
-                    &tasks,
-                    sim.episodes,
-                    sim.seed,
-                    sim.image_size,
-                    &dir,
-                    false,
-                )?;
-                eprintln!(
-                    "collected {} episodes ({} frames) into {}",
-                    c.episodes,
-                    c.frames,
-                    dir.display()
-                );
-            }
-            dir
-        }
+        (None, Some(sim)) => collect_or_reuse(&run_dir.join("data"), sim)?,
         (None, None) => unreachable!("checked when loading"),
     };
     let dataset = LeRobotDataset::open(&dataset_dir)?;

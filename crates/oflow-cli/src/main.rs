@@ -17,6 +17,7 @@ mod policy_cmd;
 mod probe_cmd;
 mod serve_cmd;
 mod sim_cmd;
+mod train_encoder_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -50,6 +51,9 @@ enum Command {
     /// Latent caches made by `encode-dataset`.
     #[command(subcommand)]
     Cache(latents_cmd::CacheCommand),
+    /// Stage 0: train a DINOv2-architecture encoder on a dataset's frames (masked-image
+    /// modelling) and write it as a Hugging Face folder, for when no DINOv2 weights exist.
+    TrainEncoder(train_encoder_cmd::TrainEncoderArgs),
     /// Stage I: collect or open the data, build the latent cache, train the foresight model.
     TrainForesight(foresight_cmd::TrainArgs),
     /// Foresight checkpoints: evaluation.
@@ -87,6 +91,7 @@ fn main() {
         Command::EncodeDataset(args) => latents_cmd::encode(args),
         Command::Cache(cmd) => latents_cmd::run(cmd),
         Command::Probe(args) => probe_cmd::run(args),
+        Command::TrainEncoder(args) => train_encoder_cmd::run(args),
         Command::TrainForesight(args) => foresight_cmd::train(args),
         Command::Foresight(cmd) => foresight_cmd::run(cmd),
         Command::Factorize(cmd) => factorize_cmd::run(cmd),

@@ -7,11 +7,16 @@ use oflow_viz::{LinePlot, Series};
 
 /// Plot the loss of every line of `metrics` (raw and exponentially smoothed) to `out`.
 pub fn loss_curve(metrics: &Path, out: &Path) -> Result<()> {
-    loss_curve_titled(metrics, out, "stage I: foresight training loss")
+    loss_curve_titled(
+        metrics,
+        out,
+        "stage I: foresight training loss",
+        "velocity MSE",
+    )
 }
 
-/// [`loss_curve`] with a title.
-pub fn loss_curve_titled(metrics: &Path, out: &Path, title: &str) -> Result<()> {
+/// [`loss_curve`] with a title and a y-axis label.
+pub fn loss_curve_titled(metrics: &Path, out: &Path, title: &str, y_label: &str) -> Result<()> {
     let text = std::fs::read_to_string(metrics)
         .with_context(|| format!("reading {}", metrics.display()))?;
     let mut raw = Vec::new();
@@ -35,7 +40,7 @@ pub fn loss_curve_titled(metrics: &Path, out: &Path, title: &str) -> Result<()> 
     let plot = LinePlot {
         title: title.into(),
         x_label: "optimizer step".into(),
-        y_label: "velocity MSE".into(),
+        y_label: y_label.into(),
         log_y: true,
         series: vec![
             Series {

@@ -351,6 +351,7 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
             "stage II: action-expert loss ({})",
             config.policy.variant.name()
         ),
+        "velocity MSE",
     )?;
     Ok(())
 }

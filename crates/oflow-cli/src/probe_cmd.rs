@@ -25,6 +25,11 @@ pub struct ProbeArgs {
     /// Use every N-th frame (bounds memory for wide encoders).
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Give the read-out the episode's instruction too (features `z ⊗ [1, one-hot of the
+    /// words that vary]`): what a language-conditioned policy can read, when the instruction
+    /// picks the object among look-alikes.
+    #[arg(long)]
+    condition_on_instruction: bool,
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -36,6 +41,7 @@ pub fn run(args: ProbeArgs) -> Result<()> {
         val_fraction: args.val_fraction,
         stride: args.stride,
         lambdas: Vec::new(),
+        condition_on_instruction: args.condition_on_instruction,
     };
     let report = probe_paths(&args.dataset, &args.cache, &options).with_context(|| {
         format!(
@@ -49,8 +55,14 @@ pub fn run(args: ProbeArgs) -> Result<()> {
         return Ok(());
     }
     println!(
-        "linear probe of {} ({} features per frame); R² on test episodes (validation R², λ)",
-        report.encoder, report.features
+        "linear probe of {} ({} features per frame{}); R² on test episodes (validation R², λ)",
+        report.encoder,
+        report.features,
+        if report.instruction_conditioned {
+            ", conditioned on the instruction"
+        } else {
+            ""
+        }
     );
     for task in &report.tasks {
         let [train, val, test] = task.episodes.each_ref().map(Vec::len);

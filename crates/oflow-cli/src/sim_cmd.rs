@@ -6,8 +6,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
 use oflow_sim::{
-    ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, ENV_STATE_NAMES, Env, EnvConfig, Expert, Perturbation,
-    PerturbationKind, STATE_NAMES, Task,
+    ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, ENV_STATE_NAMES, Env, EnvConfig, Expert, Injection,
+    Perturbation, PerturbationKind, STATE_NAMES, Task,
 };
 use serde_json::json;
 
@@ -72,6 +72,14 @@ pub struct CollectArgs {
     /// Replace an existing output folder (only once the new dataset is complete).
     #[arg(long)]
     overwrite: bool,
+    /// Demonstrate recovery (DART): add Gaussian noise of this standard deviation to every
+    /// executed motion and record the expert's intended action instead (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    inject_motion_std: f32,
+    /// Demonstrate recovery from premature grasps: per-step probability, near the target, of
+    /// closing the gripper against the expert's will for 1-3 steps (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    inject_grip_slip: f32,
     /// Print a JSON summary to stdout.
     #[arg(long)]
     json: bool,
@@ -148,20 +156,23 @@ pub fn parse_tasks(spec: &str) -> Result<Vec<Task>> {
 }
 
 /// Run the expert on one episode, recording (observation, action) frames.
-fn record_episode(config: &EnvConfig) -> Result<(bool, String, Vec<FrameRecord>)> {
+fn record_episode(
+    config: &EnvConfig,
+    injection: Injection,
+) -> Result<(bool, String, Vec<FrameRecord>)> {
     let mut env = Env::new(config.clone())?;
-    let mut expert = Expert::new(config);
+    let mut expert = Expert::new(config).with_injection(injection);
     let mut frames = Vec::new();
     while !env.done() {
         let obs = env.observation();
-        let action = expert.act(&env);
+        let (executed, label) = expert.act_and_label(&env);
         frames.push(FrameRecord {
             images: vec![obs.image.rgb],
             state: obs.state.to_vec(),
-            action: action.to_vec(),
+            action: label.to_vec(),
             environment_state: env.environment_state().to_vec(),
         });
-        env.step(action)?;
+        env.step(executed)?;
     }
     Ok((env.success(), env.instruction().to_string(), frames))
 }
@@ -179,17 +190,29 @@ pub struct Collected {
 }
 
 /// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
-/// LeRobot v2.1 dataset at `out`.
+/// LeRobot v2.1 dataset at `out`, with `injection`'s recovery noise in the executed actions.
 pub fn collect_dataset(
     tasks: &[Task],
     episodes: usize,
     seed: u64,
     size: u32,
+    injection: Injection,
     out: &Path,
     overwrite: bool,
 ) -> Result<Collected> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    let probability = 0.0..=1.0;
+    let valid = injection.motion_std >= 0.0
+        && injection.motion_std.is_finite()
+        && probability.contains(&injection.grip_slip);
+    if !valid {
+        bail!(
+            "--inject-motion-std {} must be a finite value >= 0 and --inject-grip-slip {} a probability in [0, 1]",
+            injection.motion_std,
+            injection.grip_slip
+        );
     }
     let spec = DatasetSpec {
         fps: CONTROL_HZ,
@@ -208,18 +231,30 @@ pub fn collect_dataset(
     let bar = crate::progress((tasks.len() * episodes) as u64, "collect");
     let mut provenance = Vec::new();
     let mut frames_written = 0usize;
-    let mut skipped = Vec::new();
+    let mut skipped: Vec<serde_json::Value> = Vec::new();
     for task in tasks {
         let mut next_seed = seed;
         let mut recorded = 0;
         while recorded < episodes {
             if next_seed >= seed + 2 * episodes as u64 + 10 {
+                let failed: Vec<u64> = skipped
+                    .iter()
+                    .filter(|s| s["task"] == task.name())
+                    .filter_map(|s| s["seed"].as_u64())
+                    .collect();
                 bail!(
-                    "the {task} expert failed too often (seeds {skipped:?}); nothing was written"
+                    "the {task} expert failed on {} of the {} seeds tried from {seed} ({failed:?}); nothing was written{}",
+                    failed.len(),
+                    next_seed - seed,
+                    if injection.is_active() {
+                        ": lower --inject-motion-std or --inject-grip-slip"
+                    } else {
+                        ""
+                    }
                 );
             }
             let config = EnvConfig::new(*task, next_seed).with_image_size(size);
-            let (success, instruction, frames) = record_episode(&config)?;
+            let (success, instruction, frames) = record_episode(&config, injection)?;
             if success {
                 writer.add_episode(&instruction, &frames)?;
                 frames_written += frames.len();
@@ -239,6 +274,7 @@ pub fn collect_dataset(
         "version": env!("CARGO_PKG_VERSION"),
         "image_size": size,
         "control_hz": CONTROL_HZ,
+        "injection": { "motion_std": injection.motion_std, "grip_slip": injection.grip_slip },
         "state_names": STATE_NAMES,
         "action_names": ACTION_NAMES,
         "environment_state_names": ENV_STATE_NAMES,
@@ -266,6 +302,10 @@ fn collect(args: CollectArgs) -> Result<()> {
         args.episodes,
         args.seed,
         args.size,
+        Injection {
+            motion_std: args.inject_motion_std,
+            grip_slip: args.inject_grip_slip,
+        },
         &args.out,
         args.overwrite,
     )?;

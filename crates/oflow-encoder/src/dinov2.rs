@@ -13,6 +13,8 @@ use burn::tensor::activation::{gelu, silu, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use oflow_nn::init::SeededInit;
+
 use crate::EncoderError;
 use crate::interpolate::{Bicubic, resize_grid};
 
@@ -245,6 +247,97 @@ impl Dinov2Config {
     }
 }
 
+impl Dinov2Config {
+    /// The Hugging Face `config.json` for this architecture, readable by transformers'
+    /// `AutoModel` and by [`Dinov2Config::from_hf_json`] (which parses it back unchanged).
+    pub fn to_hf_json(&self) -> String {
+        let architectures = if self.num_register_tokens > 0 {
+            "Dinov2WithRegistersModel"
+        } else {
+            "Dinov2Model"
+        };
+        let mut v = serde_json::json!({
+            "architectures": [architectures],
+            "model_type": self.model_type,
+            "hidden_size": self.hidden_size,
+            "num_hidden_layers": self.num_hidden_layers,
+            "num_attention_heads": self.num_attention_heads,
+            "mlp_ratio": self.mlp_ratio,
+            "hidden_act": "gelu",
+            "hidden_dropout_prob": 0.0,
+            "attention_probs_dropout_prob": 0.0,
+            "drop_path_rate": 0.0,
+            "initializer_range": 0.02,
+            "layer_norm_eps": self.layer_norm_eps,
+            "image_size": self.image_size,
+            "patch_size": self.patch_size,
+            "num_channels": self.num_channels,
+            "qkv_bias": self.qkv_bias,
+            "layerscale_value": self.layerscale_value,
+            "use_swiglu_ffn": self.use_swiglu_ffn,
+            "torch_dtype": "float32",
+        });
+        if self.num_register_tokens > 0 {
+            v["num_register_tokens"] = self.num_register_tokens.into();
+        }
+        serde_json::to_string_pretty(&v).expect("config serializes")
+    }
+
+    /// Fresh trainable weights drawn from `seed` (DINOv2's initialization: `N(0, 0.02²)` for
+    /// projections, the CLS, register and position embeddings, zero biases and mask token,
+    /// `layerscale_value` for the layer scales), the same on every run and backend.
+    pub fn init_seeded(&self, seed: u64, device: &Device) -> Dinov2 {
+        let mut model = self.init(device);
+        let mut init = SeededInit::new(seed);
+        let d = self.hidden_size;
+        let g = self.trained_grid();
+        const STD: f32 = 0.02;
+        let e = &mut model.embeddings;
+        e.cls_token = init.normal([1, 1, d], STD, device);
+        e.mask_token = init.zeros([1, d], device);
+        if self.num_register_tokens > 0 {
+            e.register_tokens = Some(init.normal([1, self.num_register_tokens, d], STD, device));
+        }
+        e.position_embeddings = init.normal([1, 1 + g * g, d], STD, device);
+        let conv = &mut e.patch_embeddings.projection;
+        conv.weight = init.normal(
+            [d, self.num_channels, self.patch_size, self.patch_size],
+            STD,
+            device,
+        );
+        conv.bias = Some(init.zeros([d], device));
+        let m = self.ffn_width();
+        for layer in &mut model.encoder.layer {
+            let a = &mut layer.attention;
+            for linear in [
+                &mut a.attention.query,
+                &mut a.attention.key,
+                &mut a.attention.value,
+            ] {
+                *linear = init.normal_linear(d, d, STD, device);
+                if !self.qkv_bias {
+                    linear.bias = None;
+                }
+            }
+            a.output.dense = init.normal_linear(d, d, STD, device);
+            layer.mlp = if self.use_swiglu_ffn {
+                Ffn::SwiGlu(SwiGlu {
+                    weights_in: init.normal_linear(d, 2 * m, STD, device),
+                    weights_out: init.normal_linear(m, d, STD, device),
+                })
+            } else {
+                Ffn::Mlp(Mlp {
+                    fc1: init.normal_linear(d, m, STD, device),
+                    fc2: init.normal_linear(m, d, STD, device),
+                })
+            };
+            layer.layer_scale1.lambda1 = init.constant([d], self.layerscale_value as f32, device);
+            layer.layer_scale2.lambda1 = init.constant([d], self.layerscale_value as f32, device);
+        }
+        model
+    }
+}
+
 /// The ViT: embeddings, encoder blocks, final LayerNorm.
 #[derive(Module, Debug)]
 pub struct Dinov2 {
@@ -467,6 +560,22 @@ impl Dinov2 {
     /// - `pixel_values`: `[B, C, H, W]`, H and W multiples of the patch size
     /// - output: `[B, 1 + R + (H/P)·(W/P), D]`
     pub fn forward(&self, pixel_values: Tensor<4>) -> Result<Tensor<3>, EncoderError> {
+        self.forward_masked(pixel_values, None)
+    }
+
+    /// [`Self::forward`] with some patches replaced by `embeddings.mask_token` before the
+    /// position embeddings are added (transformers' `bool_masked_pos`; DINOv2's iBOT and
+    /// masked-image-modelling objectives train through it).
+    ///
+    /// # Shapes
+    /// - `pixel_values`: `[B, C, H, W]`, H and W multiples of the patch size
+    /// - `mask`: `[B, (H/P)·(W/P)]`, 1 where a patch is masked and 0 where it is kept
+    /// - output: `[B, 1 + R + (H/P)·(W/P), D]`
+    pub fn forward_masked(
+        &self,
+        pixel_values: Tensor<4>,
+        mask: Option<Tensor<2>>,
+    ) -> Result<Tensor<3>, EncoderError> {
         let [b, _, height, width] = pixel_values.dims();
         let p = self.patch_size;
         if height % p != 0 || width % p != 0 || height == 0 || width == 0 {
@@ -484,6 +593,21 @@ impl Dinov2 {
             .forward(pixel_values);
         let d = x.dims()[1];
         let x = x.reshape([b, d, gh * gw]).swap_dims(1, 2);
+        let x = match mask {
+            Some(mask) => {
+                if mask.dims() != [b, gh * gw] {
+                    return Err(EncoderError::Config(format!(
+                        "mask of shape {:?}: expected [{b}, {}] (batch, patches)",
+                        mask.dims(),
+                        gh * gw
+                    )));
+                }
+                let m = mask.unsqueeze_dim::<3>(2);
+                let token = self.embeddings.mask_token.val().unsqueeze::<3>();
+                x * (m.clone().neg() + 1.0) + token * m
+            }
+            None => x,
+        };
         let cls = self.embeddings.cls_token.val().expand([b, 1, d]);
         let x = Tensor::cat(vec![cls, x], 1) + self.position_embeddings(gh, gw);
         let mut h = match &self.embeddings.register_tokens {

@@ -40,7 +40,7 @@ use std::path::PathBuf;
 
 pub use dinov2::{Dinov2, Dinov2Config};
 pub use encoder::{EncoderIdentity, EncoderSpec, ImageEncoder};
-pub use load::{load_hf_dir, load_weights, read_config};
+pub use load::{hf_safetensors, load_hf_dir, load_weights, read_config, save_hf_dir};
 pub use pixel_patch::{PixelPatchConfig, PixelPatchEncoder};
 pub use preprocess::{PreprocessConfig, RgbRef};
 

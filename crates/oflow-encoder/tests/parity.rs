@@ -204,3 +204,34 @@ fn preprocessing_matches_bit_image_processor() {
         }
     }
 }
+
+/// Loading a `save_pretrained` folder and writing it back with `save_hf_dir` gives the same
+/// tensors (names, shapes, dtypes and bytes) and a config that parses to the same model: the
+/// export is the transformers layout, not burn's.
+#[test]
+fn exported_folders_round_trip_transformers_checkpoints() {
+    let device = Device::flex();
+    for name in ["registers-tiny", "plain-tiny", "registers-swiglu-tiny"] {
+        let dir = fixtures().join(name);
+        let (config, model) = load_hf_dir(&dir, &device).unwrap();
+        let out = tempfile::tempdir().unwrap();
+        oflow_encoder::save_hf_dir(out.path(), &config, &model).unwrap();
+        let original = read(&dir.join("model.safetensors"));
+        let original = SafeTensors::deserialize(&original).unwrap();
+        let exported = read(&out.path().join("model.safetensors"));
+        let exported = SafeTensors::deserialize(&exported).unwrap();
+        let mut want: Vec<&str> = original.names();
+        let mut got: Vec<&str> = exported.names();
+        want.sort();
+        got.sort();
+        assert_eq!(got, want, "{name}: tensor names");
+        for key in want {
+            let (a, b) = (original.tensor(key).unwrap(), exported.tensor(key).unwrap());
+            assert_eq!(a.shape(), b.shape(), "{name} {key}");
+            assert_eq!(a.dtype(), b.dtype(), "{name} {key}");
+            assert_eq!(a.data(), b.data(), "{name} {key}: values");
+        }
+        let (again, _) = load_hf_dir(out.path(), &device).unwrap();
+        assert_eq!(again, config, "{name}: config.json");
+    }
+}

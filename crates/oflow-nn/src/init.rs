@@ -128,6 +128,16 @@ impl SeededInit {
         self.param(shape, Fill::Uniform(bound), device)
     }
 
+    /// A parameter of any shape filled with `value` (layer scales).
+    pub fn constant<const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        value: f32,
+        device: &Device,
+    ) -> Param<Tensor<D>> {
+        self.param(shape, Fill::Constant(value), device)
+    }
+
     /// A parameter of any shape filled with zeros.
     pub fn zeros<const D: usize>(
         &mut self,

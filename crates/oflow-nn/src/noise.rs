@@ -20,6 +20,8 @@ pub enum Stream {
     Noise = 4,
     /// Sampling-time noise (rollouts, evaluation).
     Sampling = 5,
+    /// Which patches are masked (masked-image modelling).
+    Mask = 6,
 }
 
 /// The generator for `(seed, step, stream)`.

@@ -30,6 +30,12 @@ pub struct ProbeOptions {
     pub stride: usize,
     /// λ candidates; empty: [`default_lambdas`] for the latent width.
     pub lambdas: Vec<f64>,
+    /// Give the map the episode's instruction too: the features become `z ⊗ [1, w]`, with `w`
+    /// the one-hot of every word that varies between the task's instructions (by position),
+    /// so a separate linear read-out can serve each named object, zone or marker. Without it,
+    /// a quantity that the instruction picks among look-alikes (the named block of two) is
+    /// out of reach of any image encoder.
+    pub condition_on_instruction: bool,
 }
 
 impl Default for ProbeOptions {
@@ -39,6 +45,7 @@ impl Default for ProbeOptions {
             val_fraction: 0.2,
             stride: 1,
             lambdas: Vec::new(),
+            condition_on_instruction: false,
         }
     }
 }
@@ -76,8 +83,10 @@ pub struct TaskProbe {
 pub struct ProbeReport {
     /// The encoder, as the cache records it (kind and label).
     pub encoder: String,
-    /// Features per frame (tokens × width).
+    /// Features per frame (tokens × width), before any instruction conditioning.
     pub features: usize,
+    /// Whether the read-out also saw the instruction ([`ProbeOptions::condition_on_instruction`]).
+    pub instruction_conditioned: bool,
     /// Per task, in order of first appearance.
     pub tasks: Vec<TaskProbe>,
 }
@@ -166,6 +175,59 @@ pub fn episodes_by_task(dataset: &LeRobotDataset) -> Result<Vec<(String, Vec<usi
     Ok(groups)
 }
 
+/// The first instruction of the episode at `position`.
+fn instruction(dataset: &LeRobotDataset, position: usize) -> String {
+    dataset.episodes()[position]
+        .tasks
+        .first()
+        .cloned()
+        .unwrap_or_default()
+}
+
+/// The words that vary between a task's instructions, by position: `(position, word)` pairs,
+/// each one column of the conditioning one-hot.
+#[derive(Debug, Default)]
+struct InstructionSlots {
+    vocabulary: Vec<(usize, String)>,
+}
+
+impl InstructionSlots {
+    fn new(instructions: impl Iterator<Item = String>) -> Self {
+        let split: Vec<Vec<String>> = instructions
+            .map(|i| i.split_whitespace().map(str::to_lowercase).collect())
+            .collect();
+        let longest = split.iter().map(Vec::len).max().unwrap_or(0);
+        let mut vocabulary = Vec::new();
+        for pos in 0..longest {
+            let mut seen: Vec<String> = split.iter().filter_map(|w| w.get(pos).cloned()).collect();
+            seen.sort();
+            seen.dedup();
+            if seen.len() > 1 {
+                vocabulary.extend(seen.into_iter().map(|w| (pos, w)));
+            }
+        }
+        Self { vocabulary }
+    }
+
+    fn len(&self) -> usize {
+        self.vocabulary.len()
+    }
+
+    /// Columns of the one-hot that `instruction` switches on.
+    fn active(&self, instruction: &str) -> Vec<usize> {
+        let words: Vec<String> = instruction
+            .split_whitespace()
+            .map(str::to_lowercase)
+            .collect();
+        self.vocabulary
+            .iter()
+            .enumerate()
+            .filter(|(_, (pos, w))| words.get(*pos) == Some(w))
+            .map(|(i, _)| i)
+            .collect()
+    }
+}
+
 /// Probe the latents of `cache` (made from `dataset`) for every quantity of every task.
 ///
 /// # Errors
@@ -210,11 +272,6 @@ pub fn probe(
         )));
     }
     let features = cache.manifest().tokens_per_frame() * cache.manifest().dim;
-    let lambdas = if options.lambdas.is_empty() {
-        default_lambdas(features)
-    } else {
-        options.lambdas.clone()
-    };
     let mut report = Vec::new();
     for (task, positions) in episodes_by_task(dataset)? {
         let n = positions.len();
@@ -231,8 +288,14 @@ pub fn probe(
             &positions[n_train..n_train + n_val],
             &positions[n_train + n_val..],
         ];
+        let slots = if options.condition_on_instruction {
+            InstructionSlots::new(positions.iter().map(|&p| instruction(dataset, p)))
+        } else {
+            InstructionSlots::default()
+        };
         // Features and environment states of every used frame, per split.
         let mut x: [Vec<f32>; 3] = Default::default();
+        let mut words: [Vec<Vec<usize>>; 3] = Default::default();
         let mut env: [Vec<f32>; 3] = Default::default();
         let mut episodes: [Vec<usize>; 3] = Default::default();
         for (s, split) in splits.iter().enumerate() {
@@ -244,8 +307,10 @@ pub fn probe(
                 let mut latents = cache.episode(meta.index)?;
                 let frames: Vec<usize> = (0..column.len()).step_by(options.stride).collect();
                 x[s].extend(latents.frames(&frames)?);
+                let active = slots.active(&instruction(dataset, position));
                 for &f in &frames {
                     env[s].extend_from_slice(column.row(f));
+                    words[s].push(active.clone());
                 }
             }
         }
@@ -260,7 +325,16 @@ pub fn probe(
                     if q.present.is_some_and(|p| e[p] != 1.0) {
                         continue;
                     }
-                    xs[s].extend_from_slice(&x[s][row * features..(row + 1) * features]);
+                    let z = &x[s][row * features..(row + 1) * features];
+                    xs[s].extend_from_slice(z);
+                    // z ⊗ one-hot: a copy of z in the block of each active word, zeros elsewhere.
+                    for v in 0..slots.len() {
+                        if words[s][row].contains(&v) {
+                            xs[s].extend_from_slice(z);
+                        } else {
+                            xs[s].extend(std::iter::repeat_n(0.0, features));
+                        }
+                    }
                     ys[s].extend_from_slice(&[e[q.x], e[q.y]]);
                 }
             }
@@ -283,7 +357,13 @@ pub fn probe(
                 x: &xs[s],
                 y: &ys[s],
             };
-            let fit = fit_ridge(features, 2, rows(0), rows(1), rows(2), &lambdas)?;
+            let width = features * (1 + slots.len());
+            let lambdas: Vec<f64> = if options.lambdas.is_empty() {
+                default_lambdas(width)
+            } else {
+                options.lambdas.clone()
+            };
+            let fit = fit_ridge(width, 2, rows(0), rows(1), rows(2), &lambdas)?;
             probes.push(QuantityProbe {
                 quantity: q.name.clone(),
                 frames: counts,
@@ -303,6 +383,7 @@ pub fn probe(
     Ok(ProbeReport {
         encoder: format!("{} '{}'", encoder.kind, encoder.label),
         features,
+        instruction_conditioned: options.condition_on_instruction,
         tasks: report,
     })
 }

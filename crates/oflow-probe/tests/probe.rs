@@ -162,3 +162,87 @@ fn a_cache_of_other_data_and_too_few_episodes_are_refused() {
     let err = probe(&data, &own, &ProbeOptions::default()).unwrap_err();
     assert!(err.to_string().contains("at least 3"), "{err}");
 }
+
+/// One task whose instruction names which of two image quantities is the target: the red level
+/// ("take the red one") or the green level ("take the green one").
+fn named_dataset(dir: &Path, episodes: usize) -> LeRobotDataset {
+    let spec = DatasetSpec {
+        fps: 10,
+        robot_type: "test".into(),
+        cameras: vec![CameraSpec {
+            name: "top".into(),
+            height: 28,
+            width: 28,
+        }],
+        state_names: vec!["s".into()],
+        action_names: vec!["a".into()],
+        environment_state_names: vec!["target_x".into(), "target_y".into()],
+    };
+    let mut writer = DatasetWriter::create(dir, spec, true).unwrap();
+    let mut rng = 11u64;
+    let mut next = move || {
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let mut provenance = Vec::new();
+    for e in 0..episodes {
+        let red = e % 2 == 0;
+        let frames: Vec<FrameRecord> = (0..12)
+            .map(|_| {
+                let (r, g, b) = (next(), next(), next());
+                let q = |v: f32| (v * 255.0).round() as u8;
+                let rgb = [q(r), q(g), q(b)].repeat(28 * 28);
+                // x is the named level, y the other one.
+                let (x, y) = if red { (q(r), q(g)) } else { (q(g), q(r)) };
+                FrameRecord {
+                    images: vec![rgb],
+                    state: vec![0.0],
+                    action: vec![0.0],
+                    environment_state: vec![x as f32 / 255.0, y as f32 / 255.0],
+                }
+            })
+            .collect();
+        let instruction = format!("take the {} one", if red { "red" } else { "green" });
+        writer.add_episode(&instruction, &frames).unwrap();
+        provenance.push(serde_json::json!({ "episode_index": e, "task": "take" }));
+    }
+    writer.finish().unwrap();
+    std::fs::write(
+        dir.join("meta/oflow_sim.json"),
+        serde_json::json!({ "episodes": provenance }).to_string(),
+    )
+    .unwrap();
+    LeRobotDataset::open(dir).unwrap()
+}
+
+#[test]
+fn conditioning_on_the_instruction_finds_the_named_quantity() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = named_dataset(&tmp.path().join("data"), 20);
+    let cache = cache(&data, &tmp.path().join("cache"));
+    let plain = probe(&data, &cache, &ProbeOptions::default()).unwrap();
+    let conditioned = probe(
+        &data,
+        &cache,
+        &ProbeOptions {
+            condition_on_instruction: true,
+            ..ProbeOptions::default()
+        },
+    )
+    .unwrap();
+    assert!(!plain.instruction_conditioned && conditioned.instruction_conditioned);
+    let r2 = |r: &oflow_probe::ProbeReport| {
+        assert_eq!(r.tasks.len(), 1, "one task despite two instructions");
+        r.tasks[0].quantities[0].test_r2
+    };
+    // Without the instruction the target is (red, green) half the time and (green, red)
+    // otherwise: no single linear map fits both.
+    assert!(r2(&plain) < 0.5, "unconditioned R² {}", r2(&plain));
+    assert!(
+        r2(&conditioned) > 0.95,
+        "conditioned R² {}",
+        r2(&conditioned)
+    );
+}

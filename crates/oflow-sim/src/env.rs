@@ -108,6 +108,7 @@ pub(crate) const STREAM_SCENE: u64 = 1;
 pub(crate) const STREAM_PERTURBATION: u64 = 2;
 pub(crate) const STREAM_EXPERT: u64 = 3;
 const STREAM_SENSOR: u64 = 4;
+pub(crate) const STREAM_INJECTION: u64 = 5;
 
 /// Consecutive still steps while holding that count as a successful handover.
 const HANDOVER_STILL_STEPS: u32 = 5;

@@ -2,11 +2,18 @@
 //! noise (per-episode speed, Gaussian action noise, short hesitations) so demonstrations are
 //! diverse. Noise is only added while moving freely, never while grasping, releasing or
 //! holding still, so the experts stay reliable.
+//!
+//! Optionally ([`Expert::with_injection`]) the expert also demonstrates recovery, as in DART
+//! (Laskey et al., 2017): the action *executed* gets extra motion noise in every phase and, near
+//! the target, an occasional premature close of the gripper, while the action *recorded*
+//! ([`Expert::act_and_label`]) is what the expert wanted at the state it reached. A policy
+//! trained on such demonstrations has seen states off the expert's narrow path, and what to
+//! do from them.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::env::{Env, EnvConfig, STREAM_EXPERT, stream};
+use crate::env::{Env, EnvConfig, STREAM_EXPERT, STREAM_INJECTION, stream};
 use crate::scene::{BLOCK_HALF, GRIPPER_RADIUS, Privileged, dist};
 use crate::task::Task;
 use crate::{CONTROL_HZ, MAX_SPEED};
@@ -37,6 +44,29 @@ pub struct Expert {
     speed: f32,
     noise: f32,
     pause: u32,
+    injection: Injection,
+    injection_rng: ChaCha8Rng,
+    /// Steps left of an injected premature close.
+    slip: u32,
+}
+
+/// What [`Expert::with_injection`] adds to the executed actions (defaults: nothing).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Injection {
+    /// Standard deviation of Gaussian noise added to both motion components of every executed
+    /// action in every phase except deliberate stops (actions are in [−1, 1] of the maximum
+    /// speed).
+    pub motion_std: f32,
+    /// Probability per step, while the gripper is within 0.1 m of the target and the expert
+    /// keeps it open, of closing it for a few steps against the expert's will.
+    pub grip_slip: f32,
+}
+
+impl Injection {
+    /// Whether it changes anything.
+    pub fn is_active(&self) -> bool {
+        self.motion_std > 0.0 || self.grip_slip > 0.0
+    }
 }
 
 type V = [f32; 2];
@@ -100,21 +130,91 @@ impl Expert {
             speed,
             noise,
             pause: 0,
+            injection: Injection::default(),
+            injection_rng: stream(config.seed, STREAM_INJECTION),
+            slip: 0,
         }
+    }
+
+    /// Inject recovery noise into the executed actions (see the module docs). Its draws come
+    /// from a stream of their own, so the expert's own behaviour for a seed is unchanged.
+    pub fn with_injection(mut self, injection: Injection) -> Self {
+        self.injection = injection;
+        self
+    }
+
+    /// The action to execute and the action to record. Without injection both are
+    /// [`Expert::act`]'s action. With it, the label is the expert's intended action at this
+    /// state (its per-episode speed included, its hesitations and noise left out) and the
+    /// executed action adds the injected noise.
+    pub fn act_and_label(&mut self, env: &Env) -> ([f32; 3], [f32; 3]) {
+        let s = env.privileged();
+        let (motion, grip, free) = self.decide(&s);
+        let executed_motion = if free { self.perturb(motion) } else { motion };
+        let clamp = |m: V, g: f32| [m[0].clamp(-1.0, 1.0), m[1].clamp(-1.0, 1.0), g];
+        let executed = clamp(executed_motion, grip);
+        if !self.injection.is_active() {
+            return (executed, executed);
+        }
+        let intended = if free {
+            scale(motion, self.speed)
+        } else {
+            motion
+        };
+        let label = clamp(intended, grip);
+        let std = self.injection.motion_std;
+        let mut noisy = executed;
+        // A deliberate stop (holding the ball still, releasing) stays a stop: the success of
+        // a handover is holding still.
+        let stopping = norm(intended) < 1e-6;
+        if std > 0.0 && !stopping {
+            for v in noisy.iter_mut().take(2) {
+                *v = (*v + self.injection_gaussian() * std).clamp(-1.0, 1.0);
+            }
+        }
+        let near = s
+            .target_object
+            .map(|i| dist(s.objects[i].pos, s.gripper_pos) < 0.1)
+            .unwrap_or(false);
+        if self.slip > 0 {
+            self.slip -= 1;
+            noisy[2] = 1.0;
+        } else if near
+            && grip < 0.0
+            && self.injection.grip_slip > 0.0
+            && self
+                .injection_rng
+                .random_bool(self.injection.grip_slip as f64)
+        {
+            self.slip = self.injection_rng.random_range(1..=3);
+            noisy[2] = 1.0;
+        }
+        (noisy, label)
+    }
+
+    fn injection_gaussian(&mut self) -> f32 {
+        let u1: f32 = self.injection_rng.random_range(f32::EPSILON..1.0);
+        let u2: f32 = self.injection_rng.random();
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
     }
 
     /// The next action for the current state of `env`.
     pub fn act(&mut self, env: &Env) -> [f32; 3] {
         let s = env.privileged();
-        let (motion, grip, free) = match self.task {
-            Task::Reach => self.reach(&s),
-            Task::Push => self.push(&s),
-            Task::PickPlace => self.pick(&s, None),
-            Task::ConveyorPick => self.pick(&s, s.belt_speed),
-            Task::Handover => self.handover(&s),
-        };
+        let (motion, grip, free) = self.decide(&s);
         let motion = if free { self.perturb(motion) } else { motion };
         [motion[0].clamp(-1.0, 1.0), motion[1].clamp(-1.0, 1.0), grip]
+    }
+
+    /// The task's state machine: motion, grip, and whether the motion is free (noise allowed).
+    fn decide(&mut self, s: &Privileged) -> (V, f32, bool) {
+        match self.task {
+            Task::Reach => self.reach(s),
+            Task::Push => self.push(s),
+            Task::PickPlace => self.pick(s, None),
+            Task::ConveyorPick => self.pick(s, s.belt_speed),
+            Task::Handover => self.handover(s),
+        }
     }
 
     fn gaussian(&mut self) -> f32 {

@@ -47,7 +47,7 @@ mod scene;
 mod task;
 
 pub use env::{Env, EnvConfig, Observation, SimError, StepOutcome};
-pub use expert::Expert;
+pub use expert::{Expert, Injection};
 pub use perturb::{Perturbation, PerturbationKind};
 pub use render::Image;
 pub use scene::{NamedColor, ObjectState, Privileged};

@@ -179,3 +179,70 @@ fn environment_state_names_the_scene_in_its_documented_order() {
         assert_eq!(held_steps > 0, grasps, "{task}: {held_steps} steps holding");
     }
 }
+
+/// An expert episode with injected recovery noise: success, executed and recorded actions.
+fn injected_rollout(
+    config: &EnvConfig,
+    injection: oflow_sim::Injection,
+) -> (bool, Vec<[f32; 3]>, Vec<[f32; 3]>) {
+    let mut env = Env::new(config.clone()).unwrap();
+    let mut expert = Expert::new(config).with_injection(injection);
+    let (mut executed, mut labels) = (Vec::new(), Vec::new());
+    while !env.done() {
+        let (run, label) = expert.act_and_label(&env);
+        executed.push(run);
+        labels.push(label);
+        env.step(run).unwrap();
+    }
+    (env.success(), executed, labels)
+}
+
+#[test]
+fn injected_noise_changes_what_is_executed_not_what_is_recorded() {
+    use oflow_sim::Injection;
+    let none = Injection::default();
+    let dart = Injection {
+        motion_std: 0.3,
+        grip_slip: 0.1,
+    };
+    let mut slips = 0;
+    for task in Task::ALL {
+        let config = EnvConfig::new(task, 21);
+        // Without injection: exactly the plain expert, label = executed.
+        let (ok, executed, labels) = injected_rollout(&config, none);
+        let plain = rollout(&config, false);
+        assert_eq!((ok, &executed), (plain.0, &plain.3), "{task}");
+        assert_eq!(executed, labels, "{task}");
+        // With it: executed actions deviate from the recorded ones, which stay in range.
+        let (_, executed, labels) = injected_rollout(&config, dart);
+        let moved = executed
+            .iter()
+            .zip(&labels)
+            .filter(|(e, l)| (e[0] - l[0]).abs() + (e[1] - l[1]).abs() > 1e-6)
+            .count();
+        assert!(
+            moved * 2 > executed.len(),
+            "{task}: {moved} of {} noised",
+            executed.len()
+        );
+        assert!(labels.iter().flatten().all(|v| (-1.0..=1.0).contains(v)));
+        slips += executed
+            .iter()
+            .zip(&labels)
+            .filter(|(e, l)| e[2] > 0.0 && l[2] < 0.0)
+            .count();
+        // Deterministic per seed.
+        assert_eq!(injected_rollout(&config, dart).1, executed, "{task}");
+    }
+    assert!(slips > 0, "no premature close was injected in any task");
+    // The experts recover from it: most noisy episodes still succeed.
+    for task in Task::ALL {
+        let solved = (0..20)
+            .filter(|&s| injected_rollout(&EnvConfig::new(task, 3000 + s), dart).0)
+            .count();
+        assert!(
+            solved >= 12,
+            "{task}: the expert solved {solved} of 20 noisy episodes"
+        );
+    }
+}

@@ -1,4 +1,6 @@
-//! oflow's training loops. Stage I ([`stage1`]) trains the foresight model on a latent cache:
+//! oflow's training loops. Stage 0 ([`stage0`]) trains a DINOv2-architecture encoder by
+//! masked-image modelling on decoded frames and exports it as a Hugging Face folder, for when no
+//! pretrained DINOv2 weights exist. Stage I ([`stage1`]) trains the foresight model on a latent cache:
 //! AdamW (weight decay 0 by default), linear warmup then cosine or constant LR, global
 //! gradient-norm clipping, gradient accumulation, an optional EMA of the weights ([`ema`]),
 //! atomic checkpoints every N steps, exact resume (model, EMA, optimizer state and every random
@@ -23,6 +25,7 @@
 
 pub mod ema;
 pub mod schedule;
+pub mod stage0;
 pub mod stage1;
 pub mod stage2;
 pub mod tubes;

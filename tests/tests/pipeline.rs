@@ -125,6 +125,24 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     );
     assert_eq!(report["episodes"], 4);
     assert_eq!(report["variant"], "oflow");
+    assert_eq!(report["noise_scale"], 1.0);
+    // A deterministic sampler: the same episodes give the same outcomes and steps whatever
+    // the noise draws, and a negative scale is refused by name.
+    let still = eval(&policy, "reach", "2", &["--noise-scale", "0"]);
+    assert_eq!(still["noise_scale"], 0.0);
+    let again = eval(&policy, "reach", "2", &["--noise-scale", "0"]);
+    assert_eq!(still["tasks"], again["tasks"]);
+    let e = failure(&[
+        "eval",
+        "--policy",
+        s(&policy),
+        "--task",
+        "reach",
+        "--episodes",
+        "1",
+        "--noise-scale=-1",
+    ]);
+    assert!(e.contains("noise scale -1"), "{e}");
     for task in ["reach", "conveyor-pick"] {
         let t = &report["tasks"][task];
         let rate = t["success"].as_f64().unwrap();

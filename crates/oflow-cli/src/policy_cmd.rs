@@ -379,6 +379,9 @@ pub struct EvalArgs {
     /// Actions executed per predicted chunk before the policy is asked again.
     #[arg(long, default_value_t = 8)]
     exec_horizon: usize,
+    /// Scale of the sampler's initial noise (1: GR00T's; 0: deterministic, near the mean).
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f32,
     /// Rendered image side (the training data's; default 112, the simulator's).
     #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
     image_size: u32,
@@ -445,7 +448,8 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     if args.gifs > 0 && args.gif_dir.is_none() {
         bail!("--gifs {} needs --gif-dir DIR", args.gifs);
     }
-    let policy = load_policy(&args.policy, args.encoder_weights.clone(), &args.device)?;
+    let mut policy = load_policy(&args.policy, args.encoder_weights.clone(), &args.device)?;
+    policy.set_noise_scale(args.noise_scale)?;
     // The privileged diagnostic reads the simulator's environment state instead of the robot
     // state (and masks the image); it is evaluated the same way and labeled in the report.
     let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
@@ -594,6 +598,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         "perturbation": perturbation.map(|p| p.kind.name()),
         "strength": perturbation.map(|p| p.strength),
         "exec_horizon": args.exec_horizon,
+        "noise_scale": args.noise_scale,
         "seed": args.seed,
         "tasks": per_task,
         "success": total_ok as f64 / total.max(1) as f64,

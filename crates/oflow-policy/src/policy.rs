@@ -84,6 +84,8 @@ pub struct Policy {
     head: oflow_action_expert::ActionHead,
     foresight_sha256: Option<String>,
     device: Device,
+    /// Scale of the initial action noise (1: GR00T's sampler).
+    noise_scale: f32,
 }
 
 impl Policy {
@@ -190,7 +192,27 @@ impl Policy {
             head: weights.action_head,
             foresight_sha256: None,
             device: device.clone(),
+            noise_scale: 1.0,
         })
+    }
+
+    /// Start the action sampler from `scale` times the standard Gaussian (default 1, GR00T's
+    /// sampler). 0 integrates from the origin: a deterministic action near the conditional mean,
+    /// which removes sampling jitter where a task needs a still or exact motion, at the cost of
+    /// averaging modes. A negative or non-finite scale is refused.
+    pub fn set_noise_scale(&mut self, scale: f32) -> Result<(), PolicyError> {
+        if !scale.is_finite() || scale < 0.0 {
+            return Err(PolicyError::Config(format!(
+                "noise scale {scale}: expected a finite value >= 0 (1 is the trained sampler)"
+            )));
+        }
+        self.noise_scale = scale;
+        Ok(())
+    }
+
+    /// The initial-noise scale ([`Policy::set_noise_scale`]).
+    pub fn noise_scale(&self) -> f32 {
+        self.noise_scale
     }
 
     /// The file it was loaded from (empty for [`Policy::from_parts`]).
@@ -330,7 +352,10 @@ impl Policy {
         let (h, a) = (self.spec.head.action_horizon, self.spec.head.action_dim);
         let noise = Tensor::<3>::from_data(
             TensorData::new(
-                gaussian(&mut rng_for(seed, 1, Stream::Sampling), b * h * a),
+                gaussian(&mut rng_for(seed, 1, Stream::Sampling), b * h * a)
+                    .into_iter()
+                    .map(|v| v * self.noise_scale)
+                    .collect::<Vec<f32>>(),
                 [b, h, a],
             ),
             &self.device,

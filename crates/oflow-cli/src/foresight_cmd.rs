@@ -337,27 +337,37 @@ fn prepare_cache(
     Ok(LatentCache::open(&cache_dir)?)
 }
 
-pub fn train(args: TrainArgs) -> Result<()> {
-    let mut config = ForesightRunConfig::load(&args.config)?;
-    if let Some(dataset) = &args.dataset {
-        config.data.dataset = Some(dataset.clone());
-        config.data.sim = None;
-    }
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-        let stem = args
-            .config
+/// The run folder of a training command: `--run-dir`, or `runs/<config name>`; refused when it
+/// already holds a run and `--resume` was not given; created otherwise.
+pub(crate) fn prepare_run_dir(
+    config: &Path,
+    run_dir: Option<&Path>,
+    resume: bool,
+) -> Result<PathBuf> {
+    let run_dir = run_dir.map(Path::to_path_buf).unwrap_or_else(|| {
+        let stem = config
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "run".into());
         PathBuf::from("runs").join(stem)
     });
-    if !args.resume && run_dir.join(oflow_trainer::stage1::STATE_FILE).exists() {
+    if !resume && run_dir.join(oflow_trainer::stage1::STATE_FILE).exists() {
         bail!(
             "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
             run_dir.display()
         );
     }
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    Ok(run_dir)
+}
+
+pub fn train(args: TrainArgs) -> Result<()> {
+    let mut config = ForesightRunConfig::load(&args.config)?;
+    if let Some(dataset) = &args.dataset {
+        config.data.dataset = Some(dataset.clone());
+        config.data.sim = None;
+    }
+    let run_dir = prepare_run_dir(&args.config, args.run_dir.as_deref(), args.resume)?;
     let device = oflow_core::device::parse_device(&args.device)?;
     let encoder = ImageEncoder::from_spec(&config.encoder, &device)?;
     let cache = prepare_cache(&config, &run_dir, &encoder, &device)?;

@@ -13,7 +13,7 @@ use oflow_policy::{Latency, LoadOptions, ObservationSource, Policy, PolicyInput}
 use oflow_sim::{ENV_STATE_DIM, Env, EnvConfig, Perturbation, PerturbationKind, STATE_DIM};
 use oflow_trainer::stage2::{
     Frozen, PolicyData, PolicyRunOptions, PolicyTemplate, PolicyTrainConfig, PolicyTrainSettings,
-    STATE_FILE, load_foresight, train_policy,
+    load_foresight, train_policy,
 };
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -201,21 +201,8 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
             args.config.display()
         ),
     };
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-        let stem = args
-            .config
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "policy".into());
-        PathBuf::from("runs").join(stem)
-    });
-    if !args.resume && run_dir.join(STATE_FILE).exists() {
-        bail!(
-            "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
-            run_dir.display()
-        );
-    }
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let run_dir =
+        crate::foresight_cmd::prepare_run_dir(&args.config, args.run_dir.as_deref(), args.resume)?;
     let device = oflow_core::device::parse_device(&args.device)?;
     if let Some(path) = &foresight_path {
         // Refuse a wrong file before its folder is searched for data.

@@ -132,21 +132,8 @@ pub fn run(args: TrainEncoderArgs) -> Result<()> {
         config.data.dataset = Some(dataset.clone());
         config.data.sim = None;
     }
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-        let stem = args
-            .config
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        PathBuf::from("runs").join(stem)
-    });
-    if !args.resume && run_dir.join(oflow_trainer::stage1::STATE_FILE).exists() {
-        bail!(
-            "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
-            run_dir.display()
-        );
-    }
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let run_dir =
+        crate::foresight_cmd::prepare_run_dir(&args.config, args.run_dir.as_deref(), args.resume)?;
     let dataset_dir = match (&config.data.dataset, &config.data.sim) {
         (Some(dir), _) => dir.clone(),
         (None, Some(sim)) => crate::foresight_cmd::collect_or_reuse(&run_dir.join("data"), sim)?,

@@ -96,7 +96,7 @@ fn stage0_configs_parse_and_describe_a_dinov2() {
 /// The SHA-256 of `configs/encoders/sim-mim/model.safetensors`, also stated in
 /// docs/ENCODER.md. Retraining the encoder (e.g. after a renderer change) changes both.
 const SHIPPED_ENCODER_SHA256: &str =
-    "9e93467ba8c2ad308281ab30e6b6357bca7cf70786e8046927f5d9dd2a1ded52";
+    "c02838b4786c2d485fc1466d7d206c12348fe755782f3fb914ffd92c5421a9fe";
 
 #[test]
 fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {

@@ -84,6 +84,14 @@ fn pipeline_on(dir: &Path, stage1: &str, variant: &str) -> std::path::PathBuf {
     dir.join(variant).join("policy.safetensors")
 }
 
+/// The encoder identity a policy file records (`oflow.encoder`).
+fn recorded_encoder(policy: &Path) -> Value {
+    let bytes = std::fs::read(policy).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let metadata = header.metadata().clone().unwrap();
+    serde_json::from_str(&metadata["oflow.encoder"]).unwrap()
+}
+
 fn eval(policy: &Path, tasks: &str, episodes: &str, extra: &[&str]) -> Value {
     let mut args = vec![
         "eval",
@@ -292,10 +300,7 @@ fn tiny_pipeline_runs_on_the_dinov2_fixture() {
     let report = eval(&policy, "reach", "1", &[]);
     assert_eq!(report["episodes"], 1);
     assert_eq!(report["variant"], "no-oa");
-    let bytes = std::fs::read(&policy).unwrap();
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let metadata = header.metadata().clone().unwrap();
-    let encoder: Value = serde_json::from_str(&metadata["oflow.encoder"]).unwrap();
+    let encoder = recorded_encoder(&policy);
     assert_eq!(encoder["kind"], "dinov2");
     assert!(
         encoder["weights_sha256"]
@@ -352,9 +357,6 @@ fn tiny_pipeline_runs_on_a_stage0_encoder() {
     let policy = pipeline_on(&tmp.path().join("run"), s(&stage1_path), "oflow");
     let report = eval(&policy, "reach", "1", &[]);
     assert_eq!(report["episodes"], 1);
-    let bytes = std::fs::read(&policy).unwrap();
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let metadata = header.metadata().clone().unwrap();
-    let encoder: Value = serde_json::from_str(&metadata["oflow.encoder"]).unwrap();
+    let encoder = recorded_encoder(&policy);
     assert_eq!(encoder["kind"], "dinov2");
 }

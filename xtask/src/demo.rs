@@ -597,14 +597,23 @@ fn encoder_table(path: &Path) -> Result<toml::Value> {
         .get("encoder")
         .cloned()
         .with_context(|| format!("{}: no [encoder] table", path.display()))?;
-    if let Some(w) = encoder.get("weights").and_then(|w| w.as_str())
-        && Path::new(w).is_relative()
-    {
-        let base = path.parent().unwrap_or(Path::new(""));
-        let absolute = base.join(w).to_string_lossy().into_owned();
-        encoder["weights"] = toml::Value::String(absolute);
+    if let Some(table) = encoder.as_table_mut() {
+        absolutize(table, &["weights"], path);
     }
     Ok(encoder)
+}
+
+/// Make the relative paths under `keys` of `table` (read from the file `origin`) absolute.
+fn absolutize(table: &mut toml::map::Map<String, toml::Value>, keys: &[&str], origin: &Path) {
+    let base = origin.parent().unwrap_or(Path::new(""));
+    for key in keys {
+        if let Some(p) = table.get(*key).and_then(|p| p.as_str())
+            && Path::new(p).is_relative()
+        {
+            let absolute = base.join(p).to_string_lossy().into_owned();
+            table.insert(key.to_string(), toml::Value::String(absolute));
+        }
+    }
 }
 
 /// The `[encoder]` section of a stage-I config as its own file (what `encode-dataset` takes).
@@ -620,16 +629,8 @@ pub(crate) fn write_encoder_of(config: &Path, path: &Path) -> Result<()> {
 fn with_encoder(config: &Path, encoder: &Path, out: &Path) -> Result<()> {
     let mut value: toml::Value = toml::from_str(&std::fs::read_to_string(config)?)?;
     value["encoder"] = encoder_table(encoder)?;
-    let base = config.parent().unwrap_or(Path::new(""));
     if let Some(data) = value.get_mut("data").and_then(|d| d.as_table_mut()) {
-        for key in ["dataset", "cache"] {
-            if let Some(p) = data.get(key).and_then(|p| p.as_str())
-                && Path::new(p).is_relative()
-            {
-                let absolute = base.join(p).to_string_lossy().into_owned();
-                data.insert(key.into(), toml::Value::String(absolute));
-            }
-        }
+        absolutize(data, &["dataset", "cache"], config);
     }
     std::fs::write(out, toml::to_string(&value)?)?;
     Ok(())

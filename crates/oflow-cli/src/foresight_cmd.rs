@@ -232,37 +232,35 @@ fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
         .filter_map(|e| e["task"].as_str().map(str::to_string))
         .collect();
     tasks.dedup();
-    let found = (meta["image_size"].as_u64(), episodes.len(), tasks.clone());
+    // Datasets from before injection existed were collected without it.
+    let recorded = &meta["injection"];
+    let injection = InjectionSection {
+        motion_std: recorded["motion_std"].as_f64().unwrap_or(0.0) as f32,
+        grip_slip: recorded["grip_slip"].as_f64().unwrap_or(0.0) as f32,
+    };
+    let found = (
+        meta["image_size"].as_u64(),
+        episodes.len(),
+        tasks.clone(),
+        injection,
+    );
     let wanted = (
         Some(sim.image_size as u64),
         sim.tasks.len() * sim.episodes,
         sim.tasks.clone(),
+        sim.injection,
     );
     if found != wanted {
         bail!(
-            "{} was collected with tasks {tasks:?}, {} episodes, image size {}, but [data.sim] asks for tasks {:?}, {} episodes, image size {}: delete it or choose another --run-dir",
+            "{} was collected with tasks {tasks:?}, {} episodes, image size {}, injection {:?}, but [data.sim] asks for tasks {:?}, {} episodes, image size {}, injection {:?}: delete it or choose another --run-dir",
             dir.display(),
             found.1,
             found.0.map_or("unknown".to_string(), |s| s.to_string()),
+            injection,
             sim.tasks,
             wanted.1,
-            sim.image_size
-        );
-    }
-    // Datasets from before injection existed were collected without it.
-    let recorded = &meta["injection"];
-    let found = (
-        recorded["motion_std"].as_f64().unwrap_or(0.0) as f32,
-        recorded["grip_slip"].as_f64().unwrap_or(0.0) as f32,
-    );
-    if found != (sim.injection.motion_std, sim.injection.grip_slip) {
-        bail!(
-            "{} was collected with injection motion_std {}, grip_slip {}, but [data.sim] asks for {}, {}: delete it or choose another --run-dir",
-            dir.display(),
-            found.0,
-            found.1,
-            sim.injection.motion_std,
-            sim.injection.grip_slip
+            sim.image_size,
+            sim.injection
         );
     }
     Ok(())

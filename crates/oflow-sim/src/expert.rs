@@ -95,6 +95,13 @@ fn dot(a: V, b: V) -> f32 {
     a[0] * b[0] + a[1] * b[1]
 }
 
+/// One standard normal draw (Box–Muller) from `rng`.
+fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
 /// Velocity command toward `to`: covers 70 % of the remaining distance per step, at most
 /// `max` of full speed.
 fn toward(from: V, to: V, max: f32) -> V {
@@ -169,7 +176,7 @@ impl Expert {
         let stopping = norm(intended) < 1e-6;
         if std > 0.0 && !stopping {
             for v in noisy.iter_mut().take(2) {
-                *v = (*v + self.injection_gaussian() * std).clamp(-1.0, 1.0);
+                *v = (*v + gaussian(&mut self.injection_rng) * std).clamp(-1.0, 1.0);
             }
         }
         let near = s
@@ -192,18 +199,10 @@ impl Expert {
         (noisy, label)
     }
 
-    fn injection_gaussian(&mut self) -> f32 {
-        let u1: f32 = self.injection_rng.random_range(f32::EPSILON..1.0);
-        let u2: f32 = self.injection_rng.random();
-        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-    }
-
-    /// The next action for the current state of `env`.
+    /// The next action to execute for the current state of `env` (with injection, the noisy
+    /// one: [`Expert::act_and_label`] also gives the action to record).
     pub fn act(&mut self, env: &Env) -> [f32; 3] {
-        let s = env.privileged();
-        let (motion, grip, free) = self.decide(&s);
-        let motion = if free { self.perturb(motion) } else { motion };
-        [motion[0].clamp(-1.0, 1.0), motion[1].clamp(-1.0, 1.0), grip]
+        self.act_and_label(env).0
     }
 
     /// The task's state machine: motion, grip, and whether the motion is free (noise allowed).
@@ -217,12 +216,6 @@ impl Expert {
         }
     }
 
-    fn gaussian(&mut self) -> f32 {
-        let u1: f32 = self.rng.random_range(f32::EPSILON..1.0);
-        let u2: f32 = self.rng.random();
-        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
-    }
-
     /// Noise while moving freely: action jitter and an occasional short hesitation.
     fn perturb(&mut self, motion: V) -> V {
         if self.pause > 0 {
@@ -232,7 +225,10 @@ impl Expert {
         if self.rng.random_bool(0.02) {
             self.pause = self.rng.random_range(1..=3);
         }
-        let n = [self.gaussian() * self.noise, self.gaussian() * self.noise];
+        let n = [
+            gaussian(&mut self.rng) * self.noise,
+            gaussian(&mut self.rng) * self.noise,
+        ];
         add(scale(motion, self.speed), n)
     }
 

@@ -567,17 +567,11 @@ pub fn train_encoder(
             &train_device,
         );
         let errors = model.patch_errors(pixels, mask.clone(), target)?;
-        let masked_count = mask.clone().sum();
-        let visible = mask.neg() + 1.0;
-        let visible_count = visible.clone().sum();
-        let masked_error = (errors.clone() * (visible.clone().neg() + 1.0)).sum()
-            / masked_count.clone().clamp_min(1.0);
-        let visible_error = (errors * visible).sum() / visible_count.clamp_min(1.0);
-        let loss = if o.mask_ratio > 0.0 {
-            masked_error.clone() + visible_error.clone() * o.visible_weight
-        } else {
-            visible_error.clone() * o.visible_weight
-        };
+        let visible = mask.clone().neg() + 1.0;
+        // Means over the masked and the visible patches (a term with no patches is 0).
+        let masked_error = (errors.clone() * mask.clone()).sum() / mask.sum().clamp_min(1.0);
+        let visible_error = (errors * visible.clone()).sum() / visible.sum().clamp_min(1.0);
+        let loss = masked_error.clone() + visible_error.clone() * o.visible_weight;
         let value = loss.clone().into_scalar::<f32>() as f64;
         if !value.is_finite() {
             return Err(TrainError::NonFinite {

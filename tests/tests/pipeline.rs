@@ -210,6 +210,31 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
         let v = open[key].as_f64().unwrap();
         assert!(v.is_finite() && v >= 0.0, "{key}: {open}");
     }
+    // With every frame shown another episode's image a camera policy's actions change.
+    let open_loop = |policy: &Path, swap: bool| -> Value {
+        let mut args = vec![
+            "open-loop",
+            "--policy",
+            s(policy),
+            "--dataset",
+            s(&data),
+            "--stride",
+            "4",
+            "--json",
+        ];
+        if swap {
+            args.push("--swap-images");
+        }
+        serde_json::from_slice(&ok(&args).stdout).unwrap()
+    };
+    let swapped = open_loop(&policy, true);
+    assert_eq!(
+        swapped["images"],
+        "swapped with the next episode of the task"
+    );
+    assert_eq!(open["images"], "own");
+    assert_eq!(swapped["frames"], open["frames"]);
+    assert_ne!(swapped["chunk_mse"], open["chunk_mse"], "{open} {swapped}");
 
     // The privileged-state diagnostic trains from the same data and is evaluated on the
     // simulator's environment state.
@@ -229,6 +254,10 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     ]);
     let report = eval(&privileged.join("policy.safetensors"), "reach", "1", &[]);
     assert_eq!(report["observation"], "environment-state");
+    // Its image tokens are masked: swapping the images changes nothing, to the last bit.
+    let own = open_loop(&privileged.join("policy.safetensors"), false);
+    let swapped = open_loop(&privileged.join("policy.safetensors"), true);
+    assert_eq!(own["tasks"], swapped["tasks"]);
     let e = failure(&[
         "train-policy",
         "--config",

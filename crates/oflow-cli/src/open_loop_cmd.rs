@@ -2,6 +2,11 @@
 //! data), per task: the mean squared error of the first action and of the whole chunk against
 //! the expert's, in the data's units, steps past an episode's end left out. Overfitting shows
 //! here before closed loop: a policy that fits its training frames but not these will not act.
+//!
+//! `--swap-images` shows every frame the image of the same frame (clamped) of the next episode
+//! of its task, with the same states, instructions and sampling noise: a policy that reads its
+//! camera gets worse, one that ignores it (copying the motion in its state, say) scores the
+//! same to the third decimal.
 
 use std::path::PathBuf;
 
@@ -32,6 +37,10 @@ pub struct OpenLoopArgs {
     /// Redirect the DINOv2 weights folder recorded in the policy.
     #[arg(long)]
     encoder_weights: Option<PathBuf>,
+    /// Show each frame the image of the same frame of the next episode of its task (states,
+    /// instructions and noise unchanged): an unchanged error means the policy ignores its camera.
+    #[arg(long)]
+    swap_images: bool,
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -98,11 +107,29 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
             );
         }
         let instruction = meta.tasks.first().cloned().unwrap_or_default();
+        let donor = if args.swap_images {
+            let same_task = &groups[group_of[position]].1;
+            let at = same_task.iter().position(|&p| p == position).unwrap_or(0);
+            let next = same_task[(at + 1) % same_task.len()];
+            if next == position {
+                bail!(
+                    "{}: --swap-images needs at least two episodes of task '{}'",
+                    args.dataset.display(),
+                    groups[group_of[position]].0
+                );
+            }
+            Some(dataset.read_episode(next)?)
+        } else {
+            None
+        };
         let frames: Vec<usize> = (0..episode.length).step_by(args.stride).collect();
         for group in frames.chunks(args.batch) {
             let images = group
                 .iter()
-                .map(|&f| episode.image(&image_key, f))
+                .map(|&f| match &donor {
+                    Some(d) => d.image(&image_key, f.min(d.length - 1)),
+                    None => episode.image(&image_key, f),
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             let inputs: Vec<PolicyInput<'_>> = group
                 .iter()
@@ -161,6 +188,7 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
         "dataset": args.dataset.display().to_string(),
         "variant": policy.spec().variant.name(),
         "observation": policy.spec().observation.name(),
+        "images": if args.swap_images { "swapped with the next episode of the task" } else { "own" },
         "tasks": report,
         "frames": total.frames,
         "first_action_mse": total.first_sq / total.first_n.max(1) as f64,
@@ -169,6 +197,9 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
+        if args.swap_images {
+            eprintln!("images swapped with the next episode of each task");
+        }
         for (task, _) in &groups {
             let r = &summary["tasks"][task];
             eprintln!(

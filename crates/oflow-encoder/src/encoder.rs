@@ -291,6 +291,7 @@ mod tests {
                 seed: 0,
                 position_dim: 0,
                 position_scale: 1.0,
+                cells: 0,
             })
         );
         let spec = EncoderSpec::from_toml(

@@ -36,6 +36,12 @@ pub struct PixelPatchConfig {
     /// color before it splits by place, so clusters follow objects rather than image regions.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub position_scale: f32,
+    /// Cells per patch side for mean-color features (default 0: the random projection). With
+    /// `cells = n` a patch's features are the mean RGB (in [−1, 1]) of each of its `n × n`
+    /// cells, so `dim` must be `3·n²`: a few-pixel object shifts its cell's color the same way
+    /// wherever it sits, which a 16-wide random projection of 588 pixels scrambles.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub cells: usize,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -63,6 +69,7 @@ impl Default for PixelPatchConfig {
             seed: 0,
             position_dim: 0,
             position_scale: 1.0,
+            cells: 0,
         }
     }
 }
@@ -103,6 +110,17 @@ impl PixelPatchConfig {
             return Err(EncoderError::Config(format!(
                 "pixel-patch encoder: position_dim = {} must be a multiple of 4 (sin and cos per axis)",
                 self.position_dim
+            )));
+        }
+        if self.cells > 0
+            && (!self.patch.is_multiple_of(self.cells) || self.dim != 3 * self.cells * self.cells)
+        {
+            return Err(EncoderError::Config(format!(
+                "pixel-patch encoder: cells = {} needs a patch side divisible by it (patch = {}) and dim = 3·cells² = {} (dim = {})",
+                self.cells,
+                self.patch,
+                3 * self.cells * self.cells,
+                self.dim
             )));
         }
         let fan_in = 3 * self.patch * self.patch;
@@ -178,9 +196,18 @@ impl PixelPatchEncoder {
             .reshape([b, c, gh, p, gw, p])
             .permute([0, 2, 4, 1, 3, 5])
             .reshape([b * gh * gw, c * p * p]);
-        let colors = patches
-            .matmul(self.projection.clone())
-            .reshape([b, gh * gw, self.config.dim]);
+        let colors = if self.config.cells > 0 {
+            let n = self.config.cells;
+            patches
+                .reshape([b * gh * gw, c, n, p / n, n, p / n])
+                .mean_dim(5)
+                .mean_dim(3)
+                .reshape([b, gh * gw, self.config.dim])
+        } else {
+            patches
+                .matmul(self.projection.clone())
+                .reshape([b, gh * gw, self.config.dim])
+        };
         if self.config.position_dim == 0 {
             return Ok(colors);
         }
@@ -240,6 +267,7 @@ mod tests {
             seed: 0,
             position_dim: 8,
             position_scale: 1.0,
+            cells: 0,
         };
         let enc = config.init(&device).unwrap();
         assert_eq!(enc.output_dim(), 11);
@@ -292,5 +320,33 @@ mod tests {
                 .to_string()
                 .contains("multiple of 4")
         );
+    }
+
+    #[test]
+    fn mean_color_cells_average_each_cell() {
+        let device = Device::flex();
+        let config = PixelPatchConfig {
+            patch: 4,
+            dim: 12,
+            cells: 2,
+            ..Default::default()
+        };
+        let enc = config.init(&device).unwrap();
+        // One 4×8 image (two patches); channel 0 of pixel (row 1, col 6) is 1, the rest 0.5.
+        let mut img = vec![0.5f32; 3 * 4 * 8];
+        img[8 + 6] = 1.0;
+        let x = Tensor::<4>::from_data(TensorData::new(img, [1, 3, 4, 8]), &device);
+        let out: Vec<f32> = enc.forward(x).unwrap().into_data().try_to_vec().unwrap();
+        assert_eq!(out.len(), 2 * 12);
+        // Pixels map to [−1, 1]: 0.5 → 0; the bright pixel is one of the 4 of cell (0, 1) of
+        // patch 1, channel 0, so that cell's mean is 1/4 and every other feature is 0.
+        let mut want = vec![0f32; 24];
+        want[12 + 1] = 0.25;
+        for (g, w) in out.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-6, "{out:?}");
+        }
+        let bad = PixelPatchConfig { dim: 10, ..config };
+        let err = bad.init(&device).unwrap_err().to_string();
+        assert!(err.contains("dim = 3·cells² = 12 (dim = 10)"), "{err}");
     }
 }

@@ -39,7 +39,7 @@
 //! let device = Device::flex();
 //! let dataset = LeRobotDataset::open(&dir.path().join("data")).unwrap();
 //! let encoder = ImageEncoder::from_spec(
-//!     &EncoderSpec::PixelPatch(PixelPatchConfig { patch: 14, dim: 8, seed: 0, position_dim: 0, position_scale: 1.0 }),
+//!     &EncoderSpec::PixelPatch(PixelPatchConfig { patch: 14, dim: 8, seed: 0, position_dim: 0, position_scale: 1.0, cells: 0 }),
 //!     &device,
 //! )
 //! .unwrap();

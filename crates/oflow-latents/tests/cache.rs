@@ -58,6 +58,7 @@ fn pixel_patch(seed: u64, device: &Device) -> ImageEncoder {
             seed,
             position_dim: 0,
             position_scale: 1.0,
+            cells: 0,
         }),
         device,
     )

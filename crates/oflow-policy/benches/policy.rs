@@ -76,6 +76,7 @@ fn main() {
             seed: 0,
             position_dim: 8,
             position_scale: 1.0,
+            cells: 0,
         }),
         &device,
     )

@@ -89,6 +89,7 @@ fn cache(dataset: &LeRobotDataset, out: &Path) -> LatentCache {
             seed: 0,
             position_dim: 0,
             position_scale: 1.0,
+            cells: 0,
         }),
         &device,
     )

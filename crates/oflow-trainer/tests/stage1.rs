@@ -56,6 +56,7 @@ fn cache(dir: &Path, length: usize) -> LatentCache {
             seed: 0,
             position_dim: 0,
             position_scale: 1.0,
+            cells: 0,
         }),
         &device,
     )

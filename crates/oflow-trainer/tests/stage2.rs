@@ -32,6 +32,7 @@ fn encoder_spec() -> EncoderSpec {
         seed: 0,
         position_dim: 4,
         position_scale: 1.0,
+        cells: 0,
     })
 }
 
@@ -596,6 +597,7 @@ fn a_plain_policy_needs_only_the_encoder() {
         seed: 1,
         position_dim: 4,
         position_scale: 1.0,
+        cells: 0,
     });
     let e = oflow_trainer::stage2::Frozen::encoder_only(other, data.cache(), &device)
         .err()

@@ -35,6 +35,18 @@ pub struct StandInConfig {
     /// Seed of the frozen projection and word table.
     #[serde(default)]
     pub seed: u64,
+    /// Width of the fixed 2-D sinusoidal code of each image token's place on the pooled grid
+    /// (a multiple of 4; default 0: none), projected to `width` by its own frozen matrix and
+    /// added to the token. A VLM's image tokens carry where they are (its ViT's position
+    /// embedding, the LLM's positions); a frozen encoder's need not (a masked-image-modelling
+    /// ViT's patch tokens hold almost none, linearly), and a policy whose cross-attention reads
+    /// a token's content but not its place cannot say where the object it found is.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub position_dim: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 fn d_width() -> usize {
@@ -62,6 +74,7 @@ impl Default for StandInConfig {
             max_words: d_max_words(),
             buckets: d_buckets(),
             seed: 0,
+            position_dim: 0,
         }
     }
 }
@@ -83,6 +96,29 @@ pub struct StandIn {
     projection: Tensor<2>,
     /// `[buckets, width]`, `N(0, 1)`.
     words: Tensor<2>,
+    /// `[pool², width]`: each pooled image token's projected place code (zeros without one).
+    places: Tensor<2>,
+}
+
+/// `[pool², position_dim]`: per axis (row, then column), `sin` and `cos` of
+/// `π·2^k·(i + 0.5)/pool` for `k < position_dim/4`, so the coarsest frequency spans the grid
+/// once and `cos` of it is monotonic in the place.
+fn place_code(pool: usize, position_dim: usize) -> Vec<f32> {
+    let f = position_dim / 4;
+    let mut out = Vec::with_capacity(pool * pool * position_dim);
+    for r in 0..pool {
+        for c in 0..pool {
+            for i in [r, c] {
+                let x = (i as f64 + 0.5) / pool as f64;
+                for k in 0..f {
+                    let w = std::f64::consts::PI * (1u64 << k) as f64;
+                    out.push((w * x).sin() as f32);
+                    out.push((w * x).cos() as f32);
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Lower-cased alphanumeric words of an instruction.
@@ -108,10 +144,34 @@ impl StandIn {
         let words = init
             .normal([config.buckets, config.width], 1.0, device)
             .val();
+        // Drawn after the word table, so configs without a place code keep their tables.
+        let cells = config.pool * config.pool;
+        let places = if config.position_dim >= 4 {
+            let code = Tensor::<2>::from_data(
+                TensorData::new(
+                    place_code(config.pool, config.position_dim),
+                    [cells, config.position_dim / 4 * 4],
+                ),
+                device,
+            );
+            // Entries N(0, 2/position_dim): the code's entries have mean square 1/2, so each
+            // output coordinate has unit variance, like a unit-variance image token's.
+            let matrix = init
+                .normal(
+                    [config.position_dim / 4 * 4, config.width],
+                    (2.0 / config.position_dim as f32).sqrt(),
+                    device,
+                )
+                .val();
+            code.matmul(matrix)
+        } else {
+            Tensor::zeros([cells, config.width], device)
+        };
         Self {
             config,
             projection,
             words,
+            places,
         }
     }
 
@@ -144,12 +204,14 @@ impl StandIn {
             || rows % p != 0
             || cols % p != 0
             || instructions.len() != b
+            || !c.position_dim.is_multiple_of(4)
         {
             return Err(VlError::Shape(format!(
                 "patches [{b}, {l}, {d}] on a {rows}x{cols} grid with {} instructions: expected width {}, \
-                 rows·cols tokens, sides divisible by pool = {p}, one instruction per frame",
+                 rows·cols tokens, sides divisible by pool = {p}, one instruction per frame, position_dim = {} a multiple of 4",
                 instructions.len(),
-                c.encoder_dim
+                c.encoder_dim,
+                c.position_dim
             )));
         }
         let device = patches.device();
@@ -165,6 +227,11 @@ impl StandIn {
                 .unsqueeze_dim::<3>(0)
                 .expand([b, d, c.width]),
         );
+        let image = if c.position_dim > 0 {
+            image + self.places.clone().unsqueeze_dim::<3>(0)
+        } else {
+            image
+        };
 
         let t = p * p + c.max_words;
         let mut ids = Vec::with_capacity(b * c.max_words);
@@ -208,7 +275,69 @@ mod tests {
             max_words: 3,
             buckets: 64,
             seed: 1,
+            position_dim: 0,
         }
+    }
+
+    #[test]
+    fn place_code_tells_image_tokens_apart_and_keeps_the_tables() {
+        let device = Device::flex();
+        let placed = StandIn::new(
+            StandInConfig {
+                position_dim: 8,
+                ..small()
+            },
+            &device,
+        );
+        let plain = StandIn::new(small(), &device);
+        let v = |t: &Tensor<2>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+        // The place code is drawn after the other tables: adding it changes neither.
+        assert_eq!(v(&placed.projection), v(&plain.projection));
+        assert_eq!(v(&placed.words), v(&plain.words));
+        // Uniform patches: without a code every image token is the same, with one none is.
+        let patches = Tensor::<3>::ones([1, 16, 4], &device);
+        let tokens = |vl: &StandIn| -> Vec<f32> {
+            vl.encode(patches.clone(), [4, 4], &["x"])
+                .unwrap()
+                .tokens
+                .into_data()
+                .try_to_vec()
+                .unwrap()
+        };
+        let (a, b) = (tokens(&plain), tokens(&placed));
+        for t in 1..4 {
+            assert_eq!(a[t * 16..(t + 1) * 16], a[..16]);
+            for u in 0..t {
+                let differ = (0..16).any(|k| (b[t * 16 + k] - b[u * 16 + k]).abs() > 1e-4);
+                assert!(differ, "tokens {t} and {u} share a place code");
+            }
+        }
+        // The code itself: token 1 of a 2×2 grid is row 0 (x = 0.25), column 1 (x = 0.75).
+        let pi = std::f64::consts::PI;
+        let expect: Vec<f32> = [0.25f64, 0.75]
+            .iter()
+            .flat_map(|x| {
+                [
+                    (pi * x).sin(),
+                    (pi * x).cos(),
+                    (2.0 * pi * x).sin(),
+                    (2.0 * pi * x).cos(),
+                ]
+            })
+            .map(|v| v as f32)
+            .collect();
+        assert_eq!(place_code(2, 8)[8..16], expect[..]);
+        // Word tokens are untouched by the code.
+        assert_eq!(a[64..], b[64..]);
+        let bad = StandIn::new(
+            StandInConfig {
+                position_dim: 6,
+                ..small()
+            },
+            &device,
+        );
+        let err = bad.encode(patches, [4, 4], &["x"]).unwrap_err().to_string();
+        assert!(err.contains("position_dim = 6"), "{err}");
     }
 
     #[test]

@@ -155,27 +155,6 @@ impl PixelPatchEncoder {
         self.config.dim + self.config.position_dim
     }
 
-    /// `[rows·cols, position_dim]`: per axis, `sin` and `cos` of `π·2^k·(i + 0.5)/n` for
-    /// `k < position_dim/4`, so the coarsest frequency spans the image once.
-    fn position_encoding(&self, rows: usize, cols: usize) -> Vec<f32> {
-        let f = self.config.position_dim / 4;
-        let mut out = Vec::with_capacity(rows * cols * 4 * f);
-        for r in 0..rows {
-            for c in 0..cols {
-                for (i, n) in [(r, rows), (c, cols)] {
-                    let x = (i as f64 + 0.5) / n as f64;
-                    for k in 0..f {
-                        let w = std::f64::consts::PI * (1u64 << k) as f64;
-                        let a = self.config.position_scale as f64;
-                        out.push((a * (w * x).sin()) as f32);
-                        out.push((a * (w * x).cos()) as f32);
-                    }
-                }
-            }
-        }
-        out
-    }
-
     /// Patch features, row-major over the grid.
     ///
     /// # Shapes
@@ -213,7 +192,12 @@ impl PixelPatchEncoder {
         }
         let position = Tensor::<3>::from_data(
             TensorData::new(
-                self.position_encoding(gh, gw),
+                oflow_nn::embedding::grid_place_code(
+                    gh,
+                    gw,
+                    self.config.position_dim,
+                    self.config.position_scale as f64,
+                ),
                 [1, gh * gw, self.config.position_dim],
             ),
             &colors.device(),

@@ -2,7 +2,8 @@
 //!
 //! DiT/FAR put cosines first with frequencies `exp(−ln(P)·i/half)`; GR00T's diffusers
 //! `Timesteps(flip_sin_to_cos=True, downscale_freq_shift=1)` divides by `half − 1` instead.
-//! Both are [`SinusoidalConfig`] settings.
+//! Both are [`SinusoidalConfig`] settings. [`grid_place_code`] is the fixed 2-D code of a
+//! token's place on a grid that the training-free encoder and the VL stand-in attach.
 
 use burn::module::Module;
 use burn::nn::Linear;
@@ -11,6 +12,28 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::init::SeededInit;
+
+/// `[rows·cols, width]` row-major: per axis (row, then column), `amplitude·sin` and
+/// `amplitude·cos` of `π·2^k·(i + 0.5)/n` for `k < width/4`, so the coarsest frequency spans
+/// the grid once and its cosine is monotonic in the place. `width` should be a multiple of 4
+/// (the remainder is left out).
+pub fn grid_place_code(rows: usize, cols: usize, width: usize, amplitude: f64) -> Vec<f32> {
+    let f = width / 4;
+    let mut out = Vec::with_capacity(rows * cols * 4 * f);
+    for r in 0..rows {
+        for c in 0..cols {
+            for (i, n) in [(r, rows), (c, cols)] {
+                let x = (i as f64 + 0.5) / n as f64;
+                for k in 0..f {
+                    let w = std::f64::consts::PI * (1u64 << k) as f64;
+                    out.push((amplitude * (w * x).sin()) as f32);
+                    out.push((amplitude * (w * x).cos()) as f32);
+                }
+            }
+        }
+    }
+    out
+}
 
 /// Sinusoidal feature settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

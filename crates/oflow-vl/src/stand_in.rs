@@ -3,6 +3,8 @@
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use oflow_nn::embedding::grid_place_code;
+
 use crate::VlError;
 
 /// FNV-1a: stable across platforms and releases (unlike `DefaultHasher`), so a word maps to
@@ -100,27 +102,6 @@ pub struct StandIn {
     places: Tensor<2>,
 }
 
-/// `[pool², position_dim]`: per axis (row, then column), `sin` and `cos` of
-/// `π·2^k·(i + 0.5)/pool` for `k < position_dim/4`, so the coarsest frequency spans the grid
-/// once and `cos` of it is monotonic in the place.
-fn place_code(pool: usize, position_dim: usize) -> Vec<f32> {
-    let f = position_dim / 4;
-    let mut out = Vec::with_capacity(pool * pool * position_dim);
-    for r in 0..pool {
-        for c in 0..pool {
-            for i in [r, c] {
-                let x = (i as f64 + 0.5) / pool as f64;
-                for k in 0..f {
-                    let w = std::f64::consts::PI * (1u64 << k) as f64;
-                    out.push((w * x).sin() as f32);
-                    out.push((w * x).cos() as f32);
-                }
-            }
-        }
-    }
-    out
-}
-
 /// Lower-cased alphanumeric words of an instruction.
 pub fn words(instruction: &str) -> Vec<String> {
     instruction
@@ -149,7 +130,7 @@ impl StandIn {
         let places = if config.position_dim >= 4 {
             let code = Tensor::<2>::from_data(
                 TensorData::new(
-                    place_code(config.pool, config.position_dim),
+                    grid_place_code(config.pool, config.pool, config.position_dim, 1.0),
                     [cells, config.position_dim / 4 * 4],
                 ),
                 device,
@@ -326,7 +307,7 @@ mod tests {
             })
             .map(|v| v as f32)
             .collect();
-        assert_eq!(place_code(2, 8)[8..16], expect[..]);
+        assert_eq!(grid_place_code(2, 2, 8, 1.0)[8..16], expect[..]);
         // Word tokens are untouched by the code.
         assert_eq!(a[64..], b[64..]);
         let bad = StandIn::new(

@@ -21,11 +21,9 @@ const NAMES: [&str; 7] = [
     "hidden_present",
 ];
 
-/// Two tasks of `episodes` episodes each; the image's red level is `seen_x` and its green
-/// level `seen_y` (so pixel-patch latents hold them linearly); `noise` is independent of the
-/// image; `hidden` is never present.
-fn dataset(dir: &Path, episodes: usize, with_env_state: bool) -> LeRobotDataset {
-    let spec = DatasetSpec {
+/// One 28×28 camera, one state and one action entry, and these environment-state names.
+fn spec(environment_state_names: Vec<String>) -> DatasetSpec {
+    DatasetSpec {
         fps: 10,
         robot_type: "test".into(),
         cameras: vec![CameraSpec {
@@ -35,12 +33,19 @@ fn dataset(dir: &Path, episodes: usize, with_env_state: bool) -> LeRobotDataset 
         }],
         state_names: vec!["s".into()],
         action_names: vec!["a".into()],
-        environment_state_names: if with_env_state {
-            NAMES.iter().map(|s| s.to_string()).collect()
-        } else {
-            vec![]
-        },
-    };
+        environment_state_names,
+    }
+}
+
+/// Two tasks of `episodes` episodes each; the image's red level is `seen_x` and its green
+/// level `seen_y` (so pixel-patch latents hold them linearly); `noise` is independent of the
+/// image; `hidden` is never present.
+fn dataset(dir: &Path, episodes: usize, with_env_state: bool) -> LeRobotDataset {
+    let spec = spec(if with_env_state {
+        NAMES.iter().map(|s| s.to_string()).collect()
+    } else {
+        vec![]
+    });
     let mut writer = DatasetWriter::create(dir, spec, true).unwrap();
     let mut rng = 7u64;
     let mut next = move || {
@@ -167,18 +172,7 @@ fn a_cache_of_other_data_and_too_few_episodes_are_refused() {
 /// One task whose instruction names which of two image quantities is the target: the red level
 /// ("take the red one") or the green level ("take the green one").
 fn named_dataset(dir: &Path, episodes: usize) -> LeRobotDataset {
-    let spec = DatasetSpec {
-        fps: 10,
-        robot_type: "test".into(),
-        cameras: vec![CameraSpec {
-            name: "top".into(),
-            height: 28,
-            width: 28,
-        }],
-        state_names: vec!["s".into()],
-        action_names: vec!["a".into()],
-        environment_state_names: vec!["target_x".into(), "target_y".into()],
-    };
+    let spec = spec(vec!["target_x".into(), "target_y".into()]);
     let mut writer = DatasetWriter::create(dir, spec, true).unwrap();
     let mut rng = 11u64;
     let mut next = move || {

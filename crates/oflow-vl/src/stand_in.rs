@@ -98,8 +98,8 @@ pub struct StandIn {
     projection: Tensor<2>,
     /// `[buckets, width]`, `N(0, 1)`.
     words: Tensor<2>,
-    /// `[pool², width]`: each pooled image token's projected place code (zeros without one).
-    places: Tensor<2>,
+    /// `[pool², width]`: each pooled image token's projected place code (`position_dim > 0`).
+    places: Option<Tensor<2>>,
 }
 
 /// Lower-cased alphanumeric words of an instruction.
@@ -127,11 +127,13 @@ impl StandIn {
             .val();
         // Drawn after the word table, so configs without a place code keep their tables.
         let cells = config.pool * config.pool;
-        let places = if config.position_dim >= 4 {
+        let places = (config.position_dim >= 4).then(|| {
+            // Whole sin/cos pairs per axis only; `encode` refuses other widths by name.
+            let width = config.position_dim / 4 * 4;
             let code = Tensor::<2>::from_data(
                 TensorData::new(
-                    grid_place_code(config.pool, config.pool, config.position_dim, 1.0),
-                    [cells, config.position_dim / 4 * 4],
+                    grid_place_code(config.pool, config.pool, width, 1.0),
+                    [cells, width],
                 ),
                 device,
             );
@@ -139,15 +141,13 @@ impl StandIn {
             // output coordinate has unit variance, like a unit-variance image token's.
             let matrix = init
                 .normal(
-                    [config.position_dim / 4 * 4, config.width],
+                    [width, config.width],
                     (2.0 / config.position_dim as f32).sqrt(),
                     device,
                 )
                 .val();
             code.matmul(matrix)
-        } else {
-            Tensor::zeros([cells, config.width], device)
-        };
+        });
         Self {
             config,
             projection,
@@ -208,10 +208,9 @@ impl StandIn {
                 .unsqueeze_dim::<3>(0)
                 .expand([b, d, c.width]),
         );
-        let image = if c.position_dim > 0 {
-            image + self.places.clone().unsqueeze_dim::<3>(0)
-        } else {
-            image
+        let image = match &self.places {
+            Some(places) => image + places.clone().unsqueeze_dim::<3>(0),
+            None => image,
         };
 
         let t = p * p + c.max_words;

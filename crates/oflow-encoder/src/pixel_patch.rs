@@ -78,8 +78,9 @@ impl Default for PixelPatchConfig {
 #[derive(Debug, Clone)]
 pub struct PixelPatchEncoder {
     config: PixelPatchConfig,
-    /// `[3·P², dim]`, entries N(0, 1/(3·P²)).
-    projection: Tensor<2>,
+    /// `[3·P², dim]`, entries N(0, 1/(3·P²)); none with `cells > 0`, whose features are
+    /// mean colors.
+    projection: Option<Tensor<2>>,
 }
 
 fn splitmix(state: &mut u64) -> u64 {
@@ -123,6 +124,12 @@ impl PixelPatchConfig {
                 self.dim
             )));
         }
+        if self.cells > 0 {
+            return Ok(PixelPatchEncoder {
+                config: self.clone(),
+                projection: None,
+            });
+        }
         let fan_in = 3 * self.patch * self.patch;
         let mut state = self.seed;
         let std = (1.0 / fan_in as f64).sqrt();
@@ -136,7 +143,7 @@ impl PixelPatchConfig {
         let projection = Tensor::from_data(TensorData::new(values, [fan_in, self.dim]), device);
         Ok(PixelPatchEncoder {
             config: self.clone(),
-            projection,
+            projection: Some(projection),
         })
     }
 }
@@ -175,17 +182,20 @@ impl PixelPatchEncoder {
             .reshape([b, c, gh, p, gw, p])
             .permute([0, 2, 4, 1, 3, 5])
             .reshape([b * gh * gw, c * p * p]);
-        let colors = if self.config.cells > 0 {
-            let n = self.config.cells;
-            patches
-                .reshape([b * gh * gw, c, n, p / n, n, p / n])
-                .mean_dim(5)
-                .mean_dim(3)
-                .reshape([b, gh * gw, self.config.dim])
-        } else {
-            patches
-                .matmul(self.projection.clone())
-                .reshape([b, gh * gw, self.config.dim])
+        let colors = match &self.projection {
+            Some(projection) => {
+                patches
+                    .matmul(projection.clone())
+                    .reshape([b, gh * gw, self.config.dim])
+            }
+            None => {
+                let n = self.config.cells;
+                patches
+                    .reshape([b * gh * gw, c, n, p / n, n, p / n])
+                    .mean_dim(5)
+                    .mean_dim(3)
+                    .reshape([b, gh * gw, self.config.dim])
+            }
         };
         if self.config.position_dim == 0 {
             return Ok(colors);
@@ -216,8 +226,15 @@ mod tests {
         let device = Device::flex();
         let enc = PixelPatchConfig::default().init(&device).unwrap();
         let again = PixelPatchConfig::default().init(&device).unwrap();
-        let a: Vec<f32> = enc.projection.clone().into_data().try_to_vec().unwrap();
-        let b: Vec<f32> = again.projection.clone().into_data().try_to_vec().unwrap();
+        let matrix = |e: &PixelPatchEncoder| -> Vec<f32> {
+            e.projection
+                .clone()
+                .unwrap()
+                .into_data()
+                .try_to_vec()
+                .unwrap()
+        };
+        let (a, b) = (matrix(&enc), matrix(&again));
         assert_eq!(a, b);
         let other = PixelPatchConfig {
             seed: 1,
@@ -225,8 +242,7 @@ mod tests {
         }
         .init(&device)
         .unwrap();
-        let c: Vec<f32> = other.projection.into_data().try_to_vec().unwrap();
-        assert_ne!(a, c);
+        assert_ne!(a, matrix(&other));
 
         // Changing one pixel changes exactly one patch's features.
         let mut img = vec![0.5f32; 3 * 28 * 42];
@@ -316,6 +332,7 @@ mod tests {
             ..Default::default()
         };
         let enc = config.init(&device).unwrap();
+        assert!(enc.projection.is_none(), "mean colors draw no projection");
         // One 4×8 image (two patches); channel 0 of pixel (row 1, col 6) is 1, the rest 0.5.
         let mut img = vec![0.5f32; 3 * 4 * 8];
         img[8 + 6] = 1.0;

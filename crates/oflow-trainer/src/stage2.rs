@@ -142,6 +142,29 @@ pub struct PolicyTrainSettings {
     /// per frame.
     #[serde(default = "d_true")]
     pub precompute: bool,
+    /// How each step draws its samples (default `frame`: uniformly over every frame).
+    #[serde(default, skip_serializing_if = "Sampling::is_frame")]
+    pub sampling: Sampling,
+}
+
+/// How stage II draws a batch from its frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampling {
+    /// Every frame equally likely (LeRobot's and GR00T's within one dataset): long episodes
+    /// get more of the steps.
+    #[default]
+    Frame,
+    /// An episode uniformly, then one of its frames uniformly: every episode gets the same
+    /// share of the steps, so a task of short episodes (the simulator's `reach`: 9 frames
+    /// against `pick-place`'s 31) is not starved when the tasks have equal episode counts.
+    Episode,
+}
+
+impl Sampling {
+    fn is_frame(&self) -> bool {
+        *self == Sampling::Frame
+    }
 }
 
 fn d_one() -> usize {
@@ -305,6 +328,8 @@ pub struct PolicyData {
     /// Every frame's latents when they fit in [`IN_MEMORY_BYTES`] (else read per batch).
     resident: Option<Vec<f32>>,
     samples: Vec<Sample>,
+    /// Each non-empty episode's samples (`samples` holds them episode by episode).
+    episode_ranges: Vec<std::ops::Range<usize>>,
     instructions: Vec<String>,
     state_dim: usize,
     action_dim: usize,
@@ -334,6 +359,7 @@ impl PolicyData {
             )));
         }
         let mut samples = Vec::new();
+        let mut episode_ranges = Vec::new();
         let mut instructions: Vec<String> = Vec::new();
         let (mut state_rows, mut action_rows) = (Vec::new(), Vec::new());
         let (mut state_dim, mut action_dim) = (0, 0);
@@ -354,6 +380,9 @@ impl PolicyData {
             (state_dim, action_dim) = (states.dim, actions.dim);
             state_rows.extend_from_slice(&states.data);
             action_rows.extend_from_slice(&actions.data);
+            if episode.length > 0 {
+                episode_ranges.push(samples.len()..samples.len() + episode.length);
+            }
             for frame in 0..episode.length {
                 let task = episode.task_index.get(frame).copied().unwrap_or(0).max(0) as usize;
                 let text = dataset
@@ -408,6 +437,7 @@ impl PolicyData {
             cache,
             resident,
             samples,
+            episode_ranges,
             instructions,
             state_dim,
             action_dim,
@@ -424,6 +454,12 @@ impl PolicyData {
     /// Whether there are none.
     pub fn is_empty(&self) -> bool {
         self.samples.is_empty()
+    }
+
+    /// Draw `b` sample indices by `sampling` (never empty: `new` refuses a dataset without
+    /// frames).
+    fn draw(&self, b: usize, sampling: Sampling, rng: &mut impl Rng) -> Vec<usize> {
+        draw(&self.episode_ranges, self.samples.len(), b, sampling, rng)
     }
 
     /// The latent cache.
@@ -457,6 +493,25 @@ impl PolicyData {
             device,
         ))
     }
+}
+
+/// `b` indices into `total` samples laid out as the consecutive, non-empty `episodes`.
+fn draw(
+    episodes: &[std::ops::Range<usize>],
+    total: usize,
+    b: usize,
+    sampling: Sampling,
+    rng: &mut impl Rng,
+) -> Vec<usize> {
+    (0..b)
+        .map(|_| match sampling {
+            Sampling::Frame => rng.random_range(0..total),
+            Sampling::Episode => {
+                let episode = rng.random_range(0..episodes.len());
+                rng.random_range(episodes[episode].clone())
+            }
+        })
+        .collect()
 }
 
 fn data_err(e: oflow_data::DataError) -> TrainError {
@@ -789,9 +844,7 @@ pub fn train_policy(
         let lr = schedule.at(step);
         let b = t.batch_size;
         let mut pick_rng = rng_for(t.seed, step, Stream::Batch);
-        let picks: Vec<usize> = (0..b)
-            .map(|_| pick_rng.random_range(0..data.samples.len()))
-            .collect();
+        let picks = data.draw(b, t.sampling, &mut pick_rng);
         let latents = data.latents(&picks, &frozen_device)?;
         let instructions: Vec<&str> = picks
             .iter()
@@ -982,5 +1035,47 @@ impl Precomputed {
             frames: self.frames.clone(),
             levels: self.levels.clone(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn episode_sampling_gives_every_episode_the_same_share() {
+        // One 1-frame episode beside a 31-frame one: by frame the short one gets 1/32 of the
+        // draws, by episode 1/2.
+        let episodes = [0..1, 1..32];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let share = |sampling, rng: &mut ChaCha8Rng| {
+            let picks = draw(&episodes, 32, 20_000, sampling, rng);
+            assert!(picks.iter().all(|&i| i < 32));
+            picks.iter().filter(|&&i| i == 0).count() as f64 / picks.len() as f64
+        };
+        let by_frame = share(Sampling::Frame, &mut rng);
+        let by_episode = share(Sampling::Episode, &mut rng);
+        assert!((by_frame - 1.0 / 32.0).abs() < 0.005, "{by_frame}");
+        assert!((by_episode - 0.5).abs() < 0.02, "{by_episode}");
+    }
+
+    #[test]
+    fn sampling_defaults_to_frame_and_reads_episode() {
+        #[derive(Deserialize)]
+        struct T {
+            #[serde(default)]
+            sampling: Sampling,
+        }
+        let t: T = serde_json::from_str("{}").unwrap();
+        assert_eq!(t.sampling, Sampling::Frame);
+        let t: T = serde_json::from_str(r#"{"sampling": "episode"}"#).unwrap();
+        assert_eq!(t.sampling, Sampling::Episode);
+        let err = serde_json::from_str::<T>(r#"{"sampling": "task"}"#)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("episode"), "{err}");
     }
 }

@@ -211,6 +211,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             seed: 5,
             checkpoint_every: 3,
             precompute: true,
+            sampling: Default::default(),
         },
     }
 }

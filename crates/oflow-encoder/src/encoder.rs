@@ -117,7 +117,7 @@ pub enum ImageEncoder {
         identity: EncoderIdentity,
     },
     /// The fallback.
-    PixelPatch(PixelPatchEncoder, EncoderIdentity),
+    PixelPatch(Box<PixelPatchEncoder>, EncoderIdentity),
 }
 
 impl ImageEncoder {
@@ -163,7 +163,7 @@ impl ImageEncoder {
                     weights_sha256: None,
                     preprocess: "\"none: pixels / 255\"".into(),
                 };
-                Ok(Self::PixelPatch(config.init(device)?, identity))
+                Ok(Self::PixelPatch(Box::new(config.init(device)?), identity))
             }
         }
     }

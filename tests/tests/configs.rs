@@ -54,6 +54,7 @@ fn stage2_configs_parse_and_fit_their_variants() {
     for file in [
         "tiny-policy.toml",
         "demo-policy.toml",
+        "base-policy.toml",
         "metaworld-policy.toml",
     ] {
         let policy: PolicyTemplate = section(file, "policy");
@@ -134,4 +135,56 @@ fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
         .unwrap();
     let tokens = encoder.patch_tokens(pixels).unwrap();
     assert_eq!(tokens.dims(), [1, 64, 64]);
+}
+
+/// The SHA-256 of `configs/policies/sim-plain-base.safetensors`, also stated in docs/POLICY.md.
+/// Retraining the base (`cargo xtask train-base --install`) changes both.
+const SHIPPED_BASE_SHA256: &str =
+    "d29ed00ad8a5a594b39a1b4ed6027fd966c8a1fcce10934d4913ee0ee3d8b716";
+
+#[test]
+fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
+    use oflow_policy::{LoadOptions, Policy, Variant};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let file = root.join("configs/policies/sim-plain-base.safetensors");
+    let bytes = std::fs::read(&file).unwrap();
+    assert!(bytes.len() <= 20 << 20, "{} bytes: over 20 MB", bytes.len());
+    let sha = oflow_core::artifact::sha256_bytes(&bytes);
+    assert_eq!(
+        sha,
+        SHIPPED_BASE_SHA256,
+        "{} changed: retrain it with `cargo xtask train-base --install` and update its hash in docs/POLICY.md and here",
+        file.display()
+    );
+    let doc = std::fs::read_to_string(root.join("docs/POLICY.md")).unwrap();
+    assert!(
+        doc.contains(&sha),
+        "docs/POLICY.md does not state the SHA-256 {sha}"
+    );
+    // The demo fine-tunes it with demo-policy.toml: the inputs it learned must be the same.
+    let base: toml::Value = section("base-policy.toml", "policy");
+    let demo: toml::Value = section("demo-policy.toml", "policy");
+    assert_eq!(
+        base, demo,
+        "configs/base-policy.toml and configs/demo-policy.toml: [policy] differs"
+    );
+    // Its encoder path is relative to the file, so it loads from any checkout and current
+    // folder; loading rebuilds that encoder and checks it is the one the base was trained on.
+    let policy = Policy::load(&file, &LoadOptions::default(), &Device::flex()).unwrap();
+    assert_eq!(policy.spec().variant, Variant::Plain);
+    let shipped_encoder =
+        oflow_encoder::EncoderSpec::from_file(&root.join("configs/encoders/sim-mim.toml")).unwrap();
+    let mut demo_encoder: oflow_encoder::EncoderSpec = section("demo.toml", "encoder");
+    demo_encoder.resolve_paths(&root.join("configs"));
+    assert_eq!(
+        demo_encoder, shipped_encoder,
+        "configs/demo.toml reads another encoder than the base"
+    );
+    assert_eq!(
+        policy.encoder().identity().digest(),
+        oflow_encoder::ImageEncoder::from_spec(&shipped_encoder, &Device::flex())
+            .unwrap()
+            .identity()
+            .digest()
+    );
 }

@@ -124,6 +124,30 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
             assert!(dir.join(run).join(file).exists(), "{run}/{file}");
         }
     }
+    // --resume of a finished run trains nothing and leaves its files as they were.
+    let plain = dir.join("plain");
+    let before: Vec<Vec<u8>> = ["policy.safetensors", "timing.json"]
+        .iter()
+        .map(|f| std::fs::read(plain.join(f)).unwrap())
+        .collect();
+    let foresight = dir.join("foresight/foresight.safetensors");
+    let out = ok(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--variant",
+        "plain",
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&plain),
+        "--resume",
+    ]);
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(said.contains("nothing trained"), "{said}");
+    for (f, b) in ["policy.safetensors", "timing.json"].iter().zip(&before) {
+        assert_eq!(&std::fs::read(plain.join(f)).unwrap(), b, "{f} changed");
+    }
     let gifs = dir.join("gifs");
     let report = eval(
         &policy,

@@ -1,10 +1,14 @@
-//! `cargo xtask demo [--run-dir DIR] [--robustness] [--episodes N]`: the main job, the paper's
-//! protocol at small scale. Collect demonstrations of every simulator task and encode them,
-//! train the foresight model (configs/demo.toml), train the `plain` action expert (no object
-//! branch: the stand-in for a pretrained VLA), fine-tune from it for the same number of steps
-//! the full model and the ablations (`oflow`, `no-foresight`, `no-oa`, and `plain` itself),
-//! evaluate every variant on every task in closed loop, and write `DIR/report.md` (tables and
-//! figures) and `DIR/results.json`. `--robustness` adds the seven perturbation axes.
+//! `cargo xtask demo [--run-dir DIR] [--robustness] [--episodes N] [--retrain-base]
+//! [--retrain-encoder]`: the main job, the paper's protocol at small scale. Collect
+//! demonstrations of every simulator task and encode them with the shipped stage-0 encoder,
+//! train the foresight model (configs/demo.toml), fine-tune from the shipped `plain` base (no
+//! object branch: the stand-in for the pretrained VLA that OFlow fine-tunes,
+//! [`crate::base::SHIPPED_BASE`]) for the same number of steps the full model and the
+//! ablations (`oflow`, `no-foresight`, `no-oa`, and `plain` itself), evaluate every variant on
+//! every task in closed loop, and write `DIR/report.md` (tables and figures) and
+//! `DIR/results.json`. `--robustness` adds the seven perturbation axes. `--retrain-base` trains
+//! the base afresh first (`cargo xtask train-base`'s phases, beside stage I); `--retrain-encoder`
+//! trains stage 0 afresh, and with it the base, which must read the encoder it was trained on.
 //!
 //! Two disjoint evaluation seed ranges: the **test** range (seeds from [`TEST_SEED`]) gives
 //! every reported number and is used for nothing else; the **validation** range (seeds from
@@ -30,6 +34,7 @@ use anyhow::{Context, Result, bail};
 use oflow_viz::{Bar, BarChart, LinePlot, Series, categorical};
 use serde_json::{Value, json};
 
+use crate::base::{self, BASE_EPISODES_PER_TASK, SHIPPED_BASE};
 use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 const TASKS: [&str; 5] = ["reach", "push", "pick-place", "conveyor-pick", "handover"];
@@ -68,6 +73,7 @@ struct Options {
     episodes: usize,
     validation: bool,
     retrain_encoder: bool,
+    retrain_base: bool,
 }
 
 impl Options {
@@ -101,6 +107,23 @@ impl Options {
     }
 }
 
+impl Options {
+    /// The phases of this invocation's pipeline: a run folder evaluated on both seed ranges
+    /// holds both evaluations, and only one of them belongs to this run's wall time.
+    fn own_timings(&self, timings: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
+        let other = if self.validation {
+            " (test seeds)"
+        } else {
+            " (validation seeds)"
+        };
+        timings
+            .iter()
+            .filter(|(k, _)| !k.ends_with(other))
+            .map(|(k, s)| (k.clone(), *s))
+            .collect()
+    }
+}
+
 fn parse(args: &[String], default_dir: &str) -> Result<Options> {
     let mut o = Options {
         run_dir: root().join(default_dir),
@@ -108,6 +131,7 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
         episodes: 50,
         validation: false,
         retrain_encoder: false,
+        retrain_base: false,
     };
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -122,11 +146,14 @@ fn parse(args: &[String], default_dir: &str) -> Result<Options> {
             "--robustness" => o.robustness = true,
             "--validation" => o.validation = true,
             "--retrain-encoder" => o.retrain_encoder = true,
+            "--retrain-base" => o.retrain_base = true,
             other => bail!(
-                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness, --validation, --retrain-encoder)"
+                "unknown option '{other}' (expected --run-dir DIR, --episodes N, --robustness, --validation, --retrain-base, --retrain-encoder)"
             ),
         }
     }
+    // The base reads the latents of the encoder it was trained on (the trainer checks it).
+    o.retrain_base |= o.retrain_encoder;
     Ok(o)
 }
 
@@ -319,9 +346,65 @@ pub fn run(args: &[String]) -> Result<()> {
             logs.join("probe.log"),
         )])
     })?;
-    let base = dir.join("base-plain");
-    // The plain base attends to no object tokens, so it trains beside stage I (one core each).
-    progress.step("stage I and the plain base", || {
+    let base_dir = dir.join("base");
+    let base_file = if o.retrain_base {
+        base::policy_file(&base_dir)
+    } else {
+        let shipped = root().join(SHIPPED_BASE);
+        if !shipped.exists() {
+            bail!(
+                "{} is missing: restore it from the repository, or train one with `cargo xtask demo --retrain-base` (or `cargo xtask train-base --install`)",
+                shipped.display()
+            );
+        }
+        shipped
+    };
+    // With --retrain-base the base's own demonstrations come first; it then trains beside
+    // stage I (one core each). With the shipped base, the `plain` fine-tune (it attends to no
+    // object tokens, so needs no foresight) takes that core instead.
+    let base_cmd = if o.retrain_base {
+        Some(base::prepare(
+            &oflow,
+            &base_dir,
+            &encoder_file,
+            &mut progress,
+        )?)
+    } else {
+        None
+    };
+    let finetune = |v: &str| {
+        let out = dir.join("variants").join(v);
+        let _ = std::fs::remove_dir_all(&out);
+        let mut cmd = Command::new(&oflow);
+        cmd.args(["train-policy", "--variant", v])
+            .args(["--steps", &FINETUNE_STEPS.to_string()])
+            .args(["--lr", FINETUNE_LR, "--config"])
+            .arg(&policy_config)
+            .arg("--foresight")
+            .arg(&foresight)
+            .arg("--init")
+            .arg(&base_file)
+            .arg("--run-dir")
+            .arg(&out);
+        (cmd, None, logs.join(format!("train-{v}.log")))
+    };
+    // `plain` reads no foresight, so it fine-tunes from the cache alone (and may start before
+    // stage I has finished).
+    let finetune_plain = || {
+        let out = dir.join("variants").join("plain");
+        let _ = std::fs::remove_dir_all(&out);
+        let mut cmd = plain_base_cmd(&oflow, &policy_config, &encoder_file, &data, &latents, &out);
+        cmd.args(["--steps", &FINETUNE_STEPS.to_string()])
+            .args(["--lr", FINETUNE_LR, "--init"])
+            .arg(&base_file);
+        (cmd, None, logs.join("train-plain.log"))
+    };
+    let stage1_phase = if o.retrain_base {
+        "stage I and the plain base"
+    } else {
+        "stage I beside the plain fine-tune"
+    };
+    progress.step(stage1_phase, || {
         let mut fs = Command::new(&oflow);
         fs.args(["train-foresight", "--config"])
             .arg(&stage1_config)
@@ -330,37 +413,20 @@ pub fn run(args: &[String]) -> Result<()> {
         if stage1.join("trainer_state.json").exists() {
             fs.arg("--resume");
         }
-        let _ = std::fs::remove_dir_all(&base);
-        let plain = plain_base_cmd(
-            &oflow,
-            &policy_config,
-            &encoder_file,
-            &data,
-            &latents,
-            &base,
-        );
-        run_parallel(vec![
-            (fs, None, logs.join("train-foresight.log")),
-            (plain, None, logs.join("train-plain-base.log")),
-        ])
+        let beside = match base_cmd {
+            Some(cmd) => (cmd, None, logs.join("train-plain-base.log")),
+            None => finetune_plain(),
+        };
+        run_parallel(vec![(fs, None, logs.join("train-foresight.log")), beside])
     })?;
     progress.step("stage II: fine-tune every variant", || {
-        let steps = FINETUNE_STEPS.to_string();
-        let mut jobs = Vec::new();
-        for v in VARIANTS {
-            let out = dir.join("variants").join(v);
-            let _ = std::fs::remove_dir_all(&out);
-            let mut cmd = Command::new(&oflow);
-            cmd.args(["train-policy", "--variant", v, "--steps", &steps])
-                .args(["--lr", FINETUNE_LR, "--config"])
-                .arg(&policy_config)
-                .arg("--foresight")
-                .arg(&foresight)
-                .arg("--init")
-                .arg(base.join("policy.safetensors"))
-                .arg("--run-dir")
-                .arg(&out);
-            jobs.push((cmd, None, logs.join(format!("train-{v}.log"))));
+        // The two that precompute foresight prototypes for every frame (the long ones) first.
+        let mut jobs: Vec<_> = ["oflow", "no-oa", "no-foresight"]
+            .into_iter()
+            .map(finetune)
+            .collect();
+        if o.retrain_base {
+            jobs.push(finetune_plain());
         }
         // Timing only: the full model without precomputed prototypes.
         let out = dir.join("timing-no-precompute");
@@ -441,11 +507,12 @@ pub fn run(args: &[String]) -> Result<()> {
             run_parallel(jobs)
         })?;
     }
-    progress.step("figures", || figures(&oflow, dir, &stage1))?;
+    progress.step("figures", || figures(&oflow, dir, &stage1, &base_file))?;
     // Phases run one after another, so their sum is the pipeline's wall time, also when an
     // earlier invocation ran some of them.
-    let total: f64 = progress.timings.values().sum();
-    report(dir, &o, &progress.timings, total)?;
+    let timings = o.own_timings(&progress.timings);
+    let total: f64 = timings.values().sum();
+    report(dir, &o, &base_file, &timings, total)?;
     eprintln!(
         "demo finished in {:.1} min: {} and {}",
         total / 60.0,
@@ -455,7 +522,7 @@ pub fn run(args: &[String]) -> Result<()> {
     Ok(())
 }
 
-fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
+fn figures(oflow: &Path, dir: &Path, stage1: &Path, base_file: &Path) -> Result<()> {
     let fig = dir.join("figures");
     std::fs::create_dir_all(&fig)?;
     // Foresight PCA strip of a conveyor-pick episode (tasks are recorded in TASKS order).
@@ -504,7 +571,13 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
     )?;
     // Loss curves of every stage-II run.
     let mut series = Vec::new();
-    let mut runs = vec![("base (plain)".to_string(), dir.join("base-plain"))];
+    // The base's own curve when this run trained it; a shipped base brings no metrics.
+    let mut runs = Vec::new();
+    let base_run = dir.join("base/policy");
+    if base_run.join("metrics.jsonl").exists() {
+        runs.push(("base (plain)".to_string(), base_run.clone()));
+    }
+    let base_steps = base::trained_steps(base_file)? as f64;
     runs.extend(
         VARIANTS
             .iter()
@@ -513,7 +586,7 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path) -> Result<()> {
     for (i, (name, run)) in runs.iter().enumerate() {
         let text = std::fs::read_to_string(run.join("metrics.jsonl"))?;
         let mut ema: Option<f64> = None;
-        let offset = if i == 0 { 0.0 } else { base_steps(dir)? };
+        let offset = if *run == base_run { 0.0 } else { base_steps };
         let points = text
             .lines()
             .filter_map(|l| serde_json::from_str::<Value>(l).ok())
@@ -663,11 +736,6 @@ fn demo_episodes_per_task() -> Result<usize> {
         .as_integer()
         .map(|n| n as usize)
         .context("configs/demo.toml: data.sim.episodes")
-}
-
-fn base_steps(dir: &Path) -> Result<f64> {
-    let t = read_json(&dir.join("base-plain/timing.json"))?;
-    Ok(t["steps"].as_f64().unwrap_or(0.0))
 }
 
 fn task_table(v: &Value) -> Value {
@@ -855,7 +923,13 @@ fn paired_cells(v: &Value) -> String {
     )
 }
 
-fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) -> Result<()> {
+fn report(
+    dir: &Path,
+    o: &Options,
+    base_file: &Path,
+    timings: &BTreeMap<String, f64>,
+    total: f64,
+) -> Result<()> {
     let eval_dir = dir.join(o.tagged("eval"));
     let axes: &[&str] = if o.robustness { &PERTURBATIONS } else { &[] };
     let evals = Evals::load(&eval_dir, &VARIANTS, axes)?;
@@ -892,6 +966,12 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
         "episodes_per_task": o.episodes,
         "seed_range": if o.validation { "validation" } else { "test" },
         "eval_seed": o.eval_seed().parse::<u64>().unwrap_or(0),
+        "base": {
+            "file": base_file.strip_prefix(root()).unwrap_or(base_file),
+            "steps": base::trained_steps(base_file)?,
+            "sha256": oflow_core::artifact::sha256_file(base_file)?,
+            "trained_in_this_run": o.retrain_base,
+        },
         "finetune_steps": FINETUNE_STEPS,
         "finetune_lr": FINETUNE_LR,
         "precompute": {
@@ -941,9 +1021,14 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
     let mut md = String::new();
     md.push_str("# OFlow demo report\n\n");
     md.push_str(&format!(
-        "Generated by `cargo xtask demo{}{}` in {:.1} min (wall clock, after compilation). \
+        "Generated by `cargo xtask demo{}{}{}` in {:.1} min (wall clock, after compilation). \
          Everything below was measured in this run.\n\n",
         if o.robustness { " --robustness" } else { "" },
+        if o.retrain_base && !o.retrain_encoder {
+            " --retrain-base"
+        } else {
+            ""
+        },
         if o.retrain_encoder {
             " --retrain-encoder"
         } else {
@@ -965,9 +1050,18 @@ fn report(dir: &Path, o: &Options, timings: &BTreeMap<String, f64>, total: f64) 
          (`configs/demo.toml`), the frozen encoder {encoder} ({stage0}), the VL \
          stand-in (pooled encoder tokens and hashed instruction words: not a language model, \
          so language-perturbation results reflect the stand-in), a 4-block action expert of \
-         width 128 (`configs/demo-policy.toml`). The `plain` head is trained first from \
-         scratch and every variant is fine-tuned from it for the same number of steps at \
-         GR00T's fine-tuning rate; the fine-tuned `plain` is the control for extra training.\n\n",
+         width 128 (`configs/demo-policy.toml`). Every variant is fine-tuned for the same \
+         number of steps ({FINETUNE_STEPS}, lr {FINETUNE_LR}) from one `plain` base, the \
+         stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
+         {base_steps} steps on {BASE_EPISODES_PER_TASK} demonstrations per task \
+         (`configs/base-policy.toml`). The fine-tuned `plain` is the control for the extra \
+         training.\n\n",
+        base_steps = base::trained_steps(base_file)?,
+        base_origin = if o.retrain_base {
+            "trained in this run (`--retrain-base`)".to_string()
+        } else {
+            format!("the shipped `{SHIPPED_BASE}` (`cargo xtask train-base`)")
+        },
     ));
     md.push_str(&format!(
         "## Success rate (%), {} episodes per task, {} seeds from {}\n\n",
@@ -1413,11 +1507,29 @@ mod tests {
             episodes: 4,
             validation: false,
             retrain_encoder: false,
+            retrain_base: false,
         };
-        let timings = BTreeMap::from([("train".to_string(), 60.0)]);
-        report(&dir, &o, &timings, 60.0).unwrap();
+        // A base file: only its header's step count is read.
+        let header = json!({"__metadata__": {"oflow.step": "123"}}).to_string();
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(header.as_bytes());
+        let base_file = dir.join("base.safetensors");
+        std::fs::write(&base_file, bytes).unwrap();
+        // A folder evaluated on both ranges: only this run's own evaluation counts.
+        let both = BTreeMap::from([
+            ("train".to_string(), 60.0),
+            (
+                "evaluate every variant (validation seeds)".to_string(),
+                30.0,
+            ),
+            ("evaluate every variant (test seeds)".to_string(), 20.0),
+        ]);
+        let timings = o.own_timings(&both);
+        assert_eq!(timings.values().sum::<f64>(), 80.0);
+        report(&dir, &o, &base_file, &timings, 80.0).unwrap();
         let results = read_json(&dir.join("results.json")).unwrap();
         assert_eq!(results["seed_range"], "test");
+        assert_eq!(results["base"]["steps"], 123);
         assert_eq!(results["variants"]["oflow"]["tasks"]["push"]["episodes"], 4);
         assert_eq!(results["variants"]["oflow"]["mean"], 0.75);
         let nf = &results["paired"]["no-foresight"]["overall"];
@@ -1431,9 +1543,12 @@ mod tests {
             "| no-foresight | 10 / 0 | 0.002 |",
             "| reach | goal | 0.25 | 0.50 |",
             "`plain` ≥ 80 % mean",
+            "trained for 123 steps on 600 demonstrations per task",
+            "in 1.3 min",
         ] {
             assert!(md.contains(needle), "{needle:?} missing from:\n{md}");
         }
+        assert!(!md.contains("validation seeds)"), "{md}");
         assert!(dir.join("figures/success.png").exists());
         // An evaluation file without per-episode outcomes cannot be paired: named.
         std::fs::write(
@@ -1441,7 +1556,9 @@ mod tests {
             json!({"tasks": {}}).to_string(),
         )
         .unwrap();
-        let err = report(&dir, &o, &timings, 60.0).unwrap_err().to_string();
+        let err = report(&dir, &o, &base_file, &timings, 80.0)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("plain.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

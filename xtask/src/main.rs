@@ -1,6 +1,7 @@
 //! Project automation: `cargo xtask <task>`. One module per task; each shells out to cargo and
 //! the `oflow` binary, so what it runs is exactly what a person could type.
 
+mod base;
 mod bench;
 mod demo;
 mod metaworld;
@@ -33,6 +34,7 @@ fn run() -> Result<()> {
         "demo" => demo::run(rest),
         "smoke" => demo::smoke(rest),
         "metaworld" => metaworld::run(rest),
+        "train-base" => base::run(rest),
         "train-encoder" => train::encoder(rest),
         "train-foresight" => train::foresight(rest),
         "train-policy" => train::policy(rest),
@@ -43,9 +45,10 @@ fn run() -> Result<()> {
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
                  openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
                  bench <sim|data|encoder|foresight|factorization|policy|server|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
-                 demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-encoder]  the main job: data, both stages, every variant, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-encoder: stage 0 afresh instead of the shipped encoder)\n  \
+                 demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-base] [--retrain-encoder]  the main job: data, stage I, every variant fine-tuned from the shipped plain base, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-base: the base trained afresh; --retrain-encoder: stage 0 afresh instead of the shipped encoder, and with it the base)\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
                  metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
+                 train-base [--run-dir DIR] [--install]  the plain base the demo fine-tunes from: 600 demonstrations per task, configs/base-policy.toml (--install: write it to configs/policies/ and print its SHA-256)\n  \
                  train-encoder --config FILE [--dataset DIR] [--run-dir DIR] [--resume]  stage 0: a DINOv2-architecture encoder by masked-image modelling on the frames\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \
                  train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--resume]  stage II"
@@ -54,7 +57,7 @@ fn run() -> Result<()> {
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, openpi-check, bench, demo, smoke, metaworld, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, openpi-check, bench, demo, smoke, metaworld, train-base, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }

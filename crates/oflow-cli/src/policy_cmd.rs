@@ -308,6 +308,16 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         },
     )?;
     bar.finish_and_clear();
+    if summary.steps_run == 0 {
+        // A finished run resumed: its checkpoint, timing and plot stay as they were.
+        eprintln!(
+            "{} already holds all {} steps; nothing trained, {} unchanged",
+            run_dir.display(),
+            summary.steps,
+            summary.checkpoint.display()
+        );
+        return Ok(());
+    }
     let per_step = summary.train_s / summary.steps_run.max(1) as f64;
     eprintln!(
         "trained {} steps ({:.1} s, {:.1} ms/step; precompute {:.1} s), final loss {:.4}; wrote {}",

@@ -117,10 +117,17 @@ impl Policy {
                 )));
             }
         }
-        if let (Some(dir), EncoderSpec::Dinov2 { weights, .. }) =
-            (&options.encoder_weights, &mut spec.encoder)
-        {
-            *weights = dir.clone();
+        match &options.encoder_weights {
+            Some(dir) => {
+                if let EncoderSpec::Dinov2 { weights, .. } = &mut spec.encoder {
+                    *weights = dir.clone();
+                }
+            }
+            // A shipped policy names its encoder relative to itself, so that it loads from any
+            // checkout (the trainer records absolute paths).
+            None => spec
+                .encoder
+                .resolve_paths(path.parent().unwrap_or(Path::new(""))),
         }
         let encoder = ImageEncoder::from_spec(&spec.encoder, device).map_err(|e| {
             bad(format!(

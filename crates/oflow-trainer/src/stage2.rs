@@ -960,6 +960,28 @@ fn check_init(
             spec.action_dim
         )));
     }
+    // The head learned what these inputs mean: a state read at other indices, or image tokens
+    // from another frozen stand-in, would load without a shape error and silently mislead it.
+    if init.state_indices != spec.state_indices {
+        let read =
+            |i: &Option<Vec<usize>>| i.as_ref().map_or("all".to_string(), |i| format!("{i:?}"));
+        return Err(TrainError::Config(format!(
+            "--init {}: its policy reads the state at indices {}, this run's [policy] state_indices gives {}",
+            path.display(),
+            read(&init.state_indices),
+            read(&spec.state_indices)
+        )));
+    }
+    if init.vl != spec.vl || init.observation != spec.observation {
+        return Err(TrainError::Config(format!(
+            "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match)",
+            path.display(),
+            init.observation.name(),
+            init.vl,
+            spec.observation.name(),
+            spec.vl
+        )));
+    }
     // A plain head never saw object tokens, so which foresight model was at hand is moot.
     if init.variant != Variant::Plain {
         let theirs = header.metadata.get(checkpoint::KEY_FORESIGHT_SHA256);

@@ -411,6 +411,43 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         .unwrap();
         assert_eq!(reports.len(), 3, "{}", v.name());
     }
+    // A head that read other state indices, or tokens of another VL stand-in, is refused.
+    let mut other_state = config(Variant::Oflow, 3);
+    other_state.policy.state_indices = Some(vec![0, 1]);
+    let err = train(
+        tmp.path(),
+        0,
+        &other_state,
+        "other-state",
+        PolicyRunOptions {
+            init: Some(plain_file.clone()),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--init") && err.contains("indices all") && err.contains("gives [0, 1]"),
+        "{err}"
+    );
+    let mut other_vl = config(Variant::Plain, 3);
+    other_vl.policy.vl.position_dim = 4;
+    let err = train(
+        tmp.path(),
+        0,
+        &other_vl,
+        "other-vl",
+        PolicyRunOptions {
+            init: Some(plain_file.clone()),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--init") && err.contains("[policy] vl and observation must match"),
+        "{err}"
+    );
     // A policy trained with another foresight checkpoint is refused as an init.
     let err = train(
         tmp.path(),

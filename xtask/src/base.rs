@@ -1,0 +1,342 @@
+//! `cargo xtask train-base [--run-dir DIR] [--install]`: the `plain` base policy that
+//! `cargo xtask demo` fine-tunes every variant from, the stand-in for a pretrained VLA (OFlow
+//! fine-tunes GR00T N1.5; this project has no pretrained VLA, so it ships its own base).
+//!
+//! It runs what a person could type: `oflow sim collect` ([`BASE_EPISODES_PER_TASK`] expert
+//! demonstrations of every task, seed 0), `oflow encode-dataset` with the shipped encoder, and
+//! `oflow train-policy --variant plain --config configs/base-policy.toml`, resuming whatever an
+//! interrupted run left. `--install` then writes the result to [`SHIPPED_BASE`] with the
+//! paths in its recorded config made portable (the encoder folder relative to the installed
+//! file, the dataset relative to the workspace), and prints its SHA-256 for docs/POLICY.md and
+//! the test that checks it. It does not evaluate the base: `oflow eval` does.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{Context, Result, bail};
+use serde_json::Value;
+
+use crate::demo::{Progress, encode_dataset, plain_base_cmd, write_encoder_of};
+use crate::{cargo, oflow_bin, phase, root, run_cmd};
+
+/// The shipped base, relative to the workspace root.
+pub(crate) const SHIPPED_BASE: &str = "configs/policies/sim-plain-base.safetensors";
+/// The base's stage-II config (its `[train]` is the base's whole schedule).
+pub(crate) const BASE_CONFIG: &str = "configs/base-policy.toml";
+/// The encoder the shipped base reads (configs/demo.toml's `[encoder]`).
+pub(crate) const BASE_ENCODER: &str = "configs/encoders/sim-mim.toml";
+/// Demonstrations per task the base trains on: 600 (67,394 frames) act where 100 do not
+/// (docs/BENCHMARKS.md, "Smaller batches find the target sooner", K2-K4).
+pub(crate) const BASE_EPISODES_PER_TASK: usize = 600;
+
+struct Options {
+    run_dir: PathBuf,
+    install: bool,
+}
+
+fn parse(args: &[String]) -> Result<Options> {
+    let mut o = Options {
+        run_dir: root().join("runs/base"),
+        install: false,
+    };
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--run-dir" => {
+                o.run_dir = PathBuf::from(it.next().context("--run-dir needs a folder")?);
+            }
+            "--install" => o.install = true,
+            other => bail!("unknown option '{other}' (expected --run-dir DIR, --install)"),
+        }
+    }
+    Ok(o)
+}
+
+pub fn run(args: &[String]) -> Result<()> {
+    let o = parse(args)?;
+    std::fs::create_dir_all(&o.run_dir)?;
+    phase("build oflow (release)", || {
+        run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
+    })?;
+    let oflow = oflow_bin("release");
+    let mut progress = Progress::new(&o.run_dir)?;
+    let policy = train(
+        &oflow,
+        &o.run_dir,
+        &root().join(BASE_ENCODER),
+        &mut progress,
+    )?;
+    if o.install {
+        let to = root().join(SHIPPED_BASE);
+        let sha = install(&policy, &to, &root().join("configs/encoders/sim-mim"))?;
+        eprintln!(
+            "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
+            to.display()
+        );
+    }
+    Ok(())
+}
+
+/// Collect, encode and train the base in `dir` with the encoder file `encoder` (an
+/// `[encoder]` table); returns the policy file. Each phase is skipped when `progress` says an
+/// earlier invocation finished it, and the training resumes from its last checkpoint.
+pub(crate) fn train(
+    oflow: &Path,
+    dir: &Path,
+    encoder: &Path,
+    progress: &mut Progress,
+) -> Result<PathBuf> {
+    let mut cmd = prepare(oflow, dir, encoder, progress)?;
+    progress.step("base: train the plain policy", || run_cmd(&mut cmd))?;
+    Ok(policy_file(dir))
+}
+
+/// The base's policy file in the run folder `dir`.
+pub(crate) fn policy_file(dir: &Path) -> PathBuf {
+    dir.join("policy").join("policy.safetensors")
+}
+
+/// Collect and encode the base's demonstrations in `dir` (phases of `progress`) and return
+/// the `oflow train-policy` command that trains it (resuming a checkpoint left in `dir`), for
+/// a caller that runs it beside other work.
+pub(crate) fn prepare(
+    oflow: &Path,
+    dir: &Path,
+    encoder: &Path,
+    progress: &mut Progress,
+) -> Result<Command> {
+    let data = dir.join("data");
+    let latents = dir.join("latents");
+    let run = dir.join("policy");
+    std::fs::create_dir_all(dir)?;
+    progress.step("base: collect demonstrations", || {
+        run_cmd(
+            Command::new(oflow)
+                .args([
+                    "sim",
+                    "collect",
+                    "--overwrite",
+                    "--task",
+                    "all",
+                    "--seed",
+                    "0",
+                ])
+                .args(["--episodes", &BASE_EPISODES_PER_TASK.to_string()])
+                .args(["--size", "112", "--out"])
+                .arg(&data),
+        )
+    })?;
+    let encoder_file = dir.join("encoder.toml");
+    write_encoder_of(encoder, &encoder_file)?;
+    progress.step("base: encode the demonstrations", || {
+        encode_dataset(oflow, &data, &encoder_file, &latents)
+    })?;
+    let mut cmd = plain_base_cmd(
+        oflow,
+        &root().join(BASE_CONFIG),
+        &encoder_file,
+        &data,
+        &latents,
+        &run,
+    );
+    if run.join("trainer_state.json").exists() {
+        cmd.arg("--resume");
+    }
+    Ok(cmd)
+}
+
+/// Copy the policy `from` to `to`, with its recorded config's encoder folder replaced by
+/// `encoder_dir` relative to `to`'s folder and its dataset paths relative to the workspace,
+/// so the file names no folder of the machine that trained it. The tensors are the same
+/// bytes. Returns the SHA-256 of the written file.
+pub(crate) fn install(from: &Path, to: &Path, encoder_dir: &Path) -> Result<String> {
+    let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
+    let (mut header, data) = split(&bytes, from)?;
+    let metadata = header
+        .get_mut("__metadata__")
+        .and_then(Value::as_object_mut)
+        .with_context(|| {
+            format!(
+                "{}: no __metadata__ in its safetensors header",
+                from.display()
+            )
+        })?;
+    let config_text = metadata
+        .get("oflow.config")
+        .and_then(Value::as_str)
+        .with_context(|| {
+            format!(
+                "{}: no oflow.config metadata (not a policy?)",
+                from.display()
+            )
+        })?;
+    let mut config: Value = serde_json::from_str(config_text)
+        .with_context(|| format!("{}: oflow.config is not JSON", from.display()))?;
+    let folder = to.parent().unwrap_or(Path::new(""));
+    let weights = &mut config["policy"]["encoder"]["weights"];
+    if weights.is_string() {
+        *weights = Value::String(relative(encoder_dir, folder)?);
+    }
+    for key in ["dataset", "cache"] {
+        let path = &mut config["data"][key];
+        if let Some(p) = path.as_str() {
+            let p = Path::new(p);
+            let portable = p
+                .strip_prefix(root())
+                .ok()
+                .or_else(|| p.file_name().map(Path::new))
+                .unwrap_or(p);
+            *path = Value::String(portable.to_string_lossy().into_owned());
+        }
+    }
+    metadata.insert(
+        "oflow.config".into(),
+        Value::String(serde_json::to_string(&config)?),
+    );
+    let mut head = serde_json::to_vec(&header)?;
+    // The data section stays 8-byte aligned, as safetensors writers keep it.
+    while head.len() % 8 != 0 {
+        head.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + head.len() + data.len());
+    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
+    out.extend_from_slice(&head);
+    out.extend_from_slice(data);
+    if let Some(parent) = to.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    // Written beside the target and renamed, so a failure never leaves half a file there.
+    let tmp = to.with_extension("safetensors.partial");
+    std::fs::write(&tmp, &out).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, to).with_context(|| format!("renaming to {}", to.display()))?;
+    Ok(oflow_core::artifact::sha256_bytes(&out))
+}
+
+/// A safetensors file's JSON header and its data section.
+fn split<'a>(bytes: &'a [u8], path: &Path) -> Result<(Value, &'a [u8])> {
+    let len = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .with_context(|| format!("{}: shorter than a safetensors header", path.display()))?;
+    let head = bytes.get(8..8 + len).with_context(|| {
+        format!(
+            "{}: its header claims {len} bytes, the file has {}",
+            path.display(),
+            bytes.len()
+        )
+    })?;
+    let header = serde_json::from_slice(head)
+        .with_context(|| format!("{}: the safetensors header is not JSON", path.display()))?;
+    Ok((header, &bytes[8 + len..]))
+}
+
+/// The `oflow.step` a policy file records (the steps its weights were trained for).
+pub(crate) fn trained_steps(path: &Path) -> Result<u64> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (header, _) = split(&bytes, path)?;
+    header["__metadata__"]["oflow.step"]
+        .as_str()
+        .and_then(|s| s.parse().ok())
+        .with_context(|| format!("{}: no oflow.step metadata", path.display()))
+}
+
+/// `target` relative to the folder `from` (both made absolute against the workspace).
+fn relative(target: &Path, from: &Path) -> Result<String> {
+    let absolute = |p: &Path| {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            root().join(p)
+        }
+    };
+    let (target, from) = (absolute(target), absolute(from));
+    let common = target
+        .components()
+        .zip(from.components())
+        .take_while(|(a, b)| a == b)
+        .count();
+    if common == 0 {
+        bail!(
+            "{} and {} share no folder: cannot name one relative to the other",
+            target.display(),
+            from.display()
+        );
+    }
+    let mut rel = PathBuf::new();
+    for _ in from.components().skip(common) {
+        rel.push("..");
+    }
+    for c in target.components().skip(common) {
+        rel.push(c);
+    }
+    Ok(rel.to_string_lossy().into_owned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_paths_climb_out_of_the_installed_folder() {
+        let r = root();
+        assert_eq!(
+            relative(
+                &r.join("configs/encoders/sim-mim"),
+                &r.join("configs/policies")
+            )
+            .unwrap(),
+            "../encoders/sim-mim"
+        );
+        assert_eq!(relative(&r.join("a/b"), &r.join("a/b")).unwrap(), "");
+    }
+
+    #[test]
+    fn install_rewrites_only_the_recorded_paths() {
+        let tmp = std::env::temp_dir().join(format!("oflow-install-{}", std::process::id()));
+        std::fs::create_dir_all(&tmp).unwrap();
+        let config = serde_json::json!({
+            "data": {"dataset": root().join("runs/base/data"), "cache": "/elsewhere/latents"},
+            "policy": {"encoder": {"kind": "dinov2", "weights": root().join("configs/encoders/sim-mim")}},
+        });
+        let header = serde_json::json!({
+            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "7"},
+            "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
+        });
+        let head = serde_json::to_vec(&header).unwrap();
+        let mut file = (head.len() as u64).to_le_bytes().to_vec();
+        file.extend_from_slice(&head);
+        file.extend_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8]);
+        let from = tmp.join("policy.safetensors");
+        std::fs::write(&from, &file).unwrap();
+        let to = tmp.join("policies/base.safetensors");
+        let sha = install(&from, &to, &tmp.join("enc")).unwrap();
+        let written = std::fs::read(&to).unwrap();
+        assert_eq!(sha, oflow_core::artifact::sha256_bytes(&written));
+        let (h, data) = split(&written, &to).unwrap();
+        assert_eq!(data, &[1, 2, 3, 4, 5, 6, 7, 8]);
+        assert_eq!(
+            (written.len() - data.len() - 8) % 8,
+            0,
+            "the data stays aligned"
+        );
+        assert_eq!(h["w"], header["w"]);
+        assert_eq!(trained_steps(&to).unwrap(), 7);
+        let c: Value =
+            serde_json::from_str(h["__metadata__"]["oflow.config"].as_str().unwrap()).unwrap();
+        assert_eq!(c["policy"]["encoder"]["weights"], "../enc");
+        assert_eq!(c["data"]["dataset"], "runs/base/data");
+        assert_eq!(c["data"]["cache"], "latents");
+        // Not a safetensors file: an error naming it, nothing written.
+        std::fs::write(tmp.join("bad.safetensors"), b"xx").unwrap();
+        let err = install(
+            &tmp.join("bad.safetensors"),
+            &tmp.join("out.safetensors"),
+            &tmp,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("bad.safetensors"), "{err}");
+        assert!(!tmp.join("out.safetensors").exists());
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+}

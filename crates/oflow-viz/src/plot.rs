@@ -79,9 +79,11 @@ fn line(image: &mut Image, (x0, y0): (f64, f64), (x1, y1): (f64, f64), color: [u
 }
 
 /// Short tick label: 3 significant digits, exponent form for very small or large values.
+/// Values up to a million (optimizer steps, frames) are written in full: "4.8e4" and "4.9e4"
+/// would label several ticks of a fine-tune at step 48,000 alike.
 pub fn tick_label(v: f64) -> String {
     let a = v.abs();
-    if a != 0.0 && !(1e-2..1e4).contains(&a) {
+    if a != 0.0 && !(1e-2..1e6).contains(&a) {
         format!("{v:.1e}")
     } else if a >= 100.0 {
         format!("{v:.0}")
@@ -372,6 +374,8 @@ mod tests {
         assert!(ink > 500, "axes and labels are drawn ({ink} px)");
         assert_eq!(tick_label(0.000123), "1.2e-4");
         assert_eq!(tick_label(12.345), "12.35");
+        assert_eq!(tick_label(48_750.0), "48750");
+        assert_eq!(tick_label(2.5e6), "2.5e6");
         // Empty input still renders a readable image.
         let empty = LinePlot {
             series: vec![],

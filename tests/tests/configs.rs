@@ -94,6 +94,28 @@ fn stage0_configs_parse_and_describe_a_dinov2() {
     }
 }
 
+/// Check a file shipped under the repository (`file`, relative to the workspace): at most
+/// 20 MB, SHA-256 `sha`, and `doc` states that hash. Returns its path.
+fn assert_shipped(file: &str, sha: &str, doc: &str, retrain: &str) -> std::path::PathBuf {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let path = root.join(file);
+    let bytes = std::fs::read(&path).unwrap();
+    assert!(bytes.len() <= 20 << 20, "{} bytes: over 20 MB", bytes.len());
+    let actual = oflow_core::artifact::sha256_bytes(&bytes);
+    assert_eq!(
+        actual,
+        sha,
+        "{} changed: retrain it with {retrain} and update its hash in {doc} and here",
+        path.display()
+    );
+    let text = std::fs::read_to_string(root.join(doc)).unwrap();
+    assert!(
+        text.contains(&actual),
+        "{doc} does not state the SHA-256 {actual}"
+    );
+    path
+}
+
 /// The SHA-256 of `configs/encoders/sim-mim/model.safetensors`, also stated in
 /// docs/ENCODER.md. Retraining the encoder (e.g. after a renderer change) changes both.
 const SHIPPED_ENCODER_SHA256: &str =
@@ -103,20 +125,11 @@ const SHIPPED_ENCODER_SHA256: &str =
 fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
     use oflow_encoder::{EncoderSpec, ImageEncoder, RgbRef};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let weights = root.join("configs/encoders/sim-mim/model.safetensors");
-    let bytes = std::fs::read(&weights).unwrap();
-    assert!(bytes.len() <= 20 << 20, "{} bytes: over 20 MB", bytes.len());
-    let sha = oflow_core::artifact::sha256_bytes(&bytes);
-    assert_eq!(
-        sha,
+    assert_shipped(
+        "configs/encoders/sim-mim/model.safetensors",
         SHIPPED_ENCODER_SHA256,
-        "{} changed: retrain it with the command in docs/ENCODER.md and update its hash there and here",
-        weights.display()
-    );
-    let doc = std::fs::read_to_string(root.join("docs/ENCODER.md")).unwrap();
-    assert!(
-        doc.contains(&sha),
-        "docs/ENCODER.md does not state the SHA-256 {sha}"
+        "docs/ENCODER.md",
+        "the command in docs/ENCODER.md",
     );
     // Through the same [encoder] path as DINOv2-B: 112-px frames give 8x8 tokens of width 64.
     let spec = EncoderSpec::from_file(&root.join("configs/encoders/sim-mim.toml")).unwrap();
@@ -146,20 +159,11 @@ const SHIPPED_BASE_SHA256: &str =
 fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
     use oflow_policy::{LoadOptions, Policy, Variant};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let file = root.join("configs/policies/sim-plain-base.safetensors");
-    let bytes = std::fs::read(&file).unwrap();
-    assert!(bytes.len() <= 20 << 20, "{} bytes: over 20 MB", bytes.len());
-    let sha = oflow_core::artifact::sha256_bytes(&bytes);
-    assert_eq!(
-        sha,
+    let file = assert_shipped(
+        "configs/policies/sim-plain-base.safetensors",
         SHIPPED_BASE_SHA256,
-        "{} changed: retrain it with `cargo xtask train-base --install` and update its hash in docs/POLICY.md and here",
-        file.display()
-    );
-    let doc = std::fs::read_to_string(root.join("docs/POLICY.md")).unwrap();
-    assert!(
-        doc.contains(&sha),
-        "docs/POLICY.md does not state the SHA-256 {sha}"
+        "docs/POLICY.md",
+        "`cargo xtask train-base --install`",
     );
     // The demo fine-tunes it with demo-policy.toml: the inputs it learned must be the same.
     let base: toml::Value = section("base-policy.toml", "policy");

@@ -202,13 +202,8 @@ pub(crate) fn install(from: &Path, to: &Path, encoder_dir: &Path) -> Result<Stri
     out.extend_from_slice(&(head.len() as u64).to_le_bytes());
     out.extend_from_slice(&head);
     out.extend_from_slice(data);
-    if let Some(parent) = to.parent() {
-        std::fs::create_dir_all(parent)?;
-    }
-    // Written beside the target and renamed, so a failure never leaves half a file there.
-    let tmp = to.with_extension("safetensors.partial");
-    std::fs::write(&tmp, &out).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, to).with_context(|| format!("renaming to {}", to.display()))?;
+    // Atomic: a failure never leaves half a file at `to` or loses the one there.
+    oflow_core::artifact::write_atomic(to, &out)?;
     Ok(oflow_core::artifact::sha256_bytes(&out))
 }
 

@@ -99,28 +99,27 @@ impl Options {
     /// run folder from before the test range existed re-evaluates rather than reusing
     /// results of other seeds.
     fn phase(&self, name: &str) -> String {
-        if self.validation {
-            format!("{name} (validation seeds)")
-        } else {
-            format!("{name} (test seeds)")
-        }
+        format!("{name}{}", range_suffix(self.validation))
     }
-}
 
-impl Options {
     /// The phases of this invocation's pipeline: a run folder evaluated on both seed ranges
     /// holds both evaluations, and only one of them belongs to this run's wall time.
     fn own_timings(&self, timings: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
-        let other = if self.validation {
-            " (test seeds)"
-        } else {
-            " (validation seeds)"
-        };
+        let other = range_suffix(!self.validation);
         timings
             .iter()
             .filter(|(k, _)| !k.ends_with(other))
             .map(|(k, s)| (k.clone(), *s))
             .collect()
+    }
+}
+
+/// What [`Options::phase`] appends to a phase of the validation or the test range.
+fn range_suffix(validation: bool) -> &'static str {
+    if validation {
+        " (validation seeds)"
+    } else {
+        " (test seeds)"
     }
 }
 
@@ -933,6 +932,7 @@ fn report(
     let eval_dir = dir.join(o.tagged("eval"));
     let axes: &[&str] = if o.robustness { &PERTURBATIONS } else { &[] };
     let evals = Evals::load(&eval_dir, &VARIANTS, axes)?;
+    let base_steps = base::trained_steps(base_file)?;
     let mut variants = serde_json::Map::new();
     let mut latency = serde_json::Map::new();
     for v in VARIANTS {
@@ -968,7 +968,7 @@ fn report(
         "eval_seed": o.eval_seed().parse::<u64>().unwrap_or(0),
         "base": {
             "file": base_file.strip_prefix(root()).unwrap_or(base_file),
-            "steps": base::trained_steps(base_file)?,
+            "steps": base_steps,
             "sha256": oflow_core::artifact::sha256_file(base_file)?,
             "trained_in_this_run": o.retrain_base,
         },
@@ -1056,7 +1056,6 @@ fn report(
          {base_steps} steps on {BASE_EPISODES_PER_TASK} demonstrations per task \
          (`configs/base-policy.toml`). The fine-tuned `plain` is the control for the extra \
          training.\n\n",
-        base_steps = base::trained_steps(base_file)?,
         base_origin = if o.retrain_base {
             "trained in this run (`--retrain-base`)".to_string()
         } else {

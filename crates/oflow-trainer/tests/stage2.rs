@@ -414,40 +414,34 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     // A head that read other state indices, or tokens of another VL stand-in, is refused.
     let mut other_state = config(Variant::Oflow, 3);
     other_state.policy.state_indices = Some(vec![0, 1]);
-    let err = train(
-        tmp.path(),
-        0,
-        &other_state,
-        "other-state",
-        PolicyRunOptions {
-            init: Some(plain_file.clone()),
-            ..Default::default()
-        },
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(
-        err.contains("--init") && err.contains("indices all") && err.contains("gives [0, 1]"),
-        "{err}"
-    );
     let mut other_vl = config(Variant::Plain, 3);
     other_vl.policy.vl.position_dim = 4;
-    let err = train(
-        tmp.path(),
-        0,
-        &other_vl,
-        "other-vl",
-        PolicyRunOptions {
-            init: Some(plain_file.clone()),
-            ..Default::default()
-        },
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(
-        err.contains("--init") && err.contains("[policy] vl and observation must match"),
-        "{err}"
-    );
+    for (run, cfg, needles) in [
+        (
+            "other-state",
+            &other_state,
+            &["--init", "indices all", "gives [0, 1]"][..],
+        ),
+        (
+            "other-vl",
+            &other_vl,
+            &["--init", "[policy] vl and observation must match"][..],
+        ),
+    ] {
+        let err = train(
+            tmp.path(),
+            0,
+            cfg,
+            run,
+            PolicyRunOptions {
+                init: Some(plain_file.clone()),
+                ..Default::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(needles.iter().all(|n| err.contains(n)), "{run}: {err}");
+    }
     // A policy trained with another foresight checkpoint is refused as an init.
     let err = train(
         tmp.path(),

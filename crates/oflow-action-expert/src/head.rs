@@ -255,6 +255,18 @@ pub struct TimestepEncoder {
     pub timestep_embedder: TimestepEmbedder,
 }
 
+/// Substrings that mark a parameter path (equally, a checkpoint key) as OFlow's object
+/// branch: the `obj_frame_embed` / `obj_level_embed` embeddings and every block's `objects`.
+/// A GR00T or `plain` checkpoint holds none of them.
+pub const OBJECT_BRANCH_KEY_PARTS: [&str; 2] = ["obj_", ".objects."];
+
+/// Whether `key` (a parameter path or checkpoint key) belongs to the object branch.
+pub fn is_object_branch_key(key: &str) -> bool {
+    OBJECT_BRANCH_KEY_PARTS
+        .iter()
+        .any(|part| key.contains(part))
+}
+
 /// OFlow's extra keys and values over the object tokens, sharing the block's queries.
 #[derive(Module, Debug)]
 pub struct ObjectAttention {

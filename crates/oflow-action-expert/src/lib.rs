@@ -43,7 +43,10 @@ pub mod head;
 pub mod layers;
 pub mod load;
 
-pub use head::{ActionHead, ActionHeadConfig, Conditioning, ObjectBranchConfig, ObjectTokens};
+pub use head::{
+    ActionHead, ActionHeadConfig, Conditioning, OBJECT_BRANCH_KEY_PARTS, ObjectBranchConfig,
+    ObjectTokens, is_object_branch_key,
+};
 
 /// What can go wrong.
 #[derive(Debug, thiserror::Error)]

@@ -66,7 +66,7 @@ pub fn load_gr00t(
     let problems = load_problems(
         &result,
         "the action head",
-        |p| p.contains("obj_") || p.contains(".objects."),
+        crate::is_object_branch_key,
         |p| p.starts_with("backbone.") || p.starts_with("_groot_model.backbone"),
     );
     if !problems.is_empty() {

@@ -118,6 +118,10 @@ pub struct TrainPolicyArgs {
     /// Override `[train] lr` (fine-tuning from --init usually wants GR00T's 1e-4).
     #[arg(long)]
     lr: Option<f64>,
+    /// Override `[train] branch_lr`: the object branch's peak rate (it starts at zero, and a
+    /// fine-tune from a `plain` base that lacks it may want it faster than --lr).
+    #[arg(long)]
+    branch_lr: Option<f64>,
     /// Override `[train] precompute`.
     #[arg(long)]
     precompute: Option<bool>,
@@ -177,6 +181,9 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
     }
     if let Some(lr) = args.lr {
         config.train.lr = lr;
+    }
+    if let Some(lr) = args.branch_lr {
+        config.train.branch_lr = Some(lr);
     }
     if let Some(p) = args.precompute {
         config.train.precompute = p;

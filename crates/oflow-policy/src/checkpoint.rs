@@ -15,7 +15,7 @@ use std::path::Path;
 use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
-use oflow_action_expert::ActionHead;
+use oflow_action_expert::{ActionHead, is_object_branch_key};
 use oflow_foresight::Foresight;
 use oflow_nn::store::{
     check_kind_version, load_exact, load_problems, safetensors_metadata, to_safetensors,
@@ -193,11 +193,13 @@ pub fn init_head_from(path: &Path, head: &mut ActionHead) -> Result<PolicyHeader
     let result = head
         .load_from(&mut store)
         .map_err(|e| file_err(path, e.to_string()))?;
-    let is_branch = |p: &str| p.contains("obj_") || p.contains(".objects.");
     // The foresight tensors of the file are not part of the head.
-    let problems = load_problems(&result, "the configured action head", is_branch, |p| {
-        p.starts_with("foresight.")
-    });
+    let problems = load_problems(
+        &result,
+        "the configured action head",
+        is_object_branch_key,
+        |p| p.starts_with("foresight."),
+    );
     if !problems.is_empty() {
         return Err(file_err(
             path,

@@ -27,9 +27,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
+use burn::module::ParamGroup;
+use burn::optim::lr_scheduler::module_lr_scheduler::{ModuleLearningRate, ModuleLrScheduler};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use oflow_action_expert::{ActionHead, ActionHeadConfig, ObjectTokens};
+use oflow_action_expert::{ActionHead, ActionHeadConfig, OBJECT_BRANCH_KEY_PARTS, ObjectTokens};
 use oflow_core::artifact::sha256_file;
 use oflow_data::{ACTION_KEY, LeRobotDataset, action_chunk};
 use oflow_encoder::EncoderSpec;
@@ -110,6 +112,12 @@ pub struct PolicyTrainSettings {
     /// Peak learning rate (1e-4).
     #[serde(default = "d_lr")]
     pub lr: f64,
+    /// Peak learning rate of OFlow's object branch (the `obj_*` embeddings and every block's
+    /// `objects` keys and values), on `lr`'s warmup and decay; absent: `lr`. The branch
+    /// starts with zero values, and a fine-tune from a base without it moves it little at
+    /// the base's rate. A `plain` head has no branch and ignores it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub branch_lr: Option<f64>,
     /// AdamW weight decay (1e-5).
     #[serde(default = "d_wd")]
     pub weight_decay: f32,
@@ -586,6 +594,9 @@ pub struct PolicyStepReport {
     pub loss: f64,
     /// Learning rate used.
     pub lr: f64,
+    /// Learning rate of the object branch, where `[train] branch_lr` sets one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub branch_lr: Option<f64>,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     /// Samples per second over the step (frozen stages included when not precomputed).
@@ -631,6 +642,27 @@ fn optimizer(t: &PolicyTrainSettings) -> ModuleOptimizer {
         .with_epsilon(t.eps)
         .with_weight_decay(t.weight_decay)
         .init()
+}
+
+/// The object branch's rate at a step whose scheduled rate is `lr`: `[train] branch_lr` on
+/// the same schedule, when set and the head has a branch.
+fn branch_rate(t: &PolicyTrainSettings, head: &ActionHeadConfig, lr: f64) -> Option<f64> {
+    let branch = t.branch_lr.filter(|_| head.objects.is_some())?;
+    Some(lr * branch / t.lr)
+}
+
+/// One step's per-parameter rates: `lr`, and `branch_lr` on the parameters whose path marks
+/// them as the object branch (burn's parameter groups, matched by path as the checkpoint
+/// keys are).
+fn step_rates(lr: f64, branch_lr: Option<f64>) -> ModuleLearningRate {
+    let mut rates = ModuleLrScheduler::new(lr);
+    if let Some(branch) = branch_lr {
+        rates = rates.with_group(
+            ParamGroup::from_any_predicates(OBJECT_BRANCH_KEY_PARTS.to_vec()),
+            branch,
+        );
+    }
+    rates.step()
 }
 
 struct Run<'a> {
@@ -721,6 +753,13 @@ pub fn train_policy(
         return Err(TrainError::Config(
             "train.steps, batch_size and checkpoint_every must be positive".into(),
         ));
+    }
+    for (name, value) in [("lr", Some(t.lr)), ("branch_lr", t.branch_lr)] {
+        if let Some(v) = value.filter(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(TrainError::Config(format!(
+                "train.{name} = {v}: expected a positive learning rate"
+            )));
+        }
     }
     if !(0.0..1.0).contains(&t.warmup_ratio) {
         return Err(TrainError::Config(format!(
@@ -909,13 +948,15 @@ pub fn train_policy(
         }
         let mut grads = GradientsParams::from_grads(loss.backward(), &head);
         let grad_norm = average_and_clip(&head, &mut grads, 1, t.grad_clip);
-        head = optim.step(lr, head, grads);
+        let branch_lr = branch_rate(t, &spec.head, lr);
+        head = optim.step(step_rates(lr, branch_lr), head, grads);
         completed = step + 1;
         last_loss = value;
         let report = PolicyStepReport {
             step: completed,
             loss: value,
             lr,
+            branch_lr,
             grad_norm,
             samples_per_s: b as f64 / step_started.elapsed().as_secs_f64().max(1e-9),
         };
@@ -1065,6 +1106,125 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// One AdamW step moves every element with a gradient by exactly its rate (`m̂/√v̂ = ±1`),
+    /// so the step shows which rate each parameter got. At the first step only the branch's
+    /// values have a gradient (its keys act through values that are still zero).
+    #[test]
+    fn branch_lr_reaches_the_object_branch_and_only_it() {
+        let device = Device::flex().autodiff();
+        let config = ActionHeadConfig {
+            action_dim: 3,
+            action_horizon: 4,
+            max_state_dim: 5,
+            hidden_size: 16,
+            input_embedding_dim: 16,
+            backbone_embedding_dim: 8,
+            max_num_embodiments: 1,
+            num_target_vision_tokens: 2,
+            max_seq_len: 8,
+            dit_layers: 2,
+            dit_heads: 2,
+            dit_head_dim: 8,
+            vl_layers: 1,
+            vl_heads: 2,
+            vl_head_dim: 4,
+            num_inference_timesteps: 2,
+            num_timestep_buckets: 1000,
+            objects: Some(oflow_action_expert::ObjectBranchConfig {
+                latent_dim: 6,
+                frames: 2,
+                levels: 2,
+            }),
+        };
+        let head = stable_param_ids(config.init(0, &device).unwrap());
+        let normal = |shape: [usize; 3], seed: u64| {
+            Tensor::<3>::from_data(
+                TensorData::new(
+                    gaussian(&mut rng_for(seed, 0, Stream::Noise), shape.iter().product()),
+                    shape,
+                ),
+                &device,
+            )
+        };
+        let objects = ObjectTokens {
+            tokens: normal([2, 4, 6], 1),
+            frames: vec![0, 0, 1, 1],
+            levels: vec![0, 1, 0, 1],
+        };
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(vec![0i64; 2], [2]), &device);
+        let cond = head
+            .condition(
+                normal([2, 3, 8], 2),
+                None,
+                normal([2, 1, 5], 3),
+                ids,
+                Some(objects),
+            )
+            .unwrap();
+        let mask = Tensor::<3>::ones([2, 4, 3], &device);
+        let loss = head
+            .loss(
+                normal([2, 4, 3], 4),
+                mask,
+                normal([2, 4, 3], 5),
+                &[0.3, 0.7],
+                &cond,
+            )
+            .unwrap();
+        let grads = GradientsParams::from_grads(loss.backward(), &head);
+        let values = |h: &ActionHead| {
+            let branch = h.model.transformer_blocks[0].objects.as_ref().unwrap();
+            (
+                branch.to_v_obj.weight.val().inner(),
+                h.model.proj_out_2.weight.val().inner(),
+            )
+        };
+        let (branch_before, rest_before) = values(&head);
+        let settings: PolicyTrainSettings = serde_json::from_str(
+            r#"{"steps": 1, "batch_size": 1, "lr": 1e-3, "branch_lr": 5e-2, "weight_decay": 0.0}"#,
+        )
+        .unwrap();
+        let (base, branch) = (1e-4, branch_rate(&settings, &config, 1e-4).unwrap());
+        assert!((branch - 5e-3).abs() < 1e-12, "{branch}");
+        let head = optimizer(&settings).step(step_rates(base, Some(branch)), head, grads);
+        let (branch_after, rest_after) = values(&head);
+        let moved = |a: Tensor<2>, b: Tensor<2>| (a - b).abs().max().into_scalar::<f32>() as f64;
+        let branch_moved = moved(branch_after, branch_before);
+        let rest_moved = moved(rest_after, rest_before);
+        assert!(
+            (branch_moved - branch).abs() < 0.01 * branch,
+            "{branch_moved}"
+        );
+        assert!((rest_moved - base).abs() < 0.01 * base, "{rest_moved}");
+    }
+
+    #[test]
+    fn branch_rate_follows_the_schedule_and_needs_a_branch() {
+        let settings = |extra: &str| -> PolicyTrainSettings {
+            serde_json::from_str(&format!(
+                r#"{{"steps": 1, "batch_size": 1, "lr": 1e-4{extra}}}"#
+            ))
+            .unwrap()
+        };
+        let with_branch = ActionHeadConfig {
+            objects: Some(oflow_action_expert::ObjectBranchConfig {
+                latent_dim: 6,
+                frames: 1,
+                levels: 1,
+            }),
+            ..ActionHeadConfig::default()
+        };
+        let plain = ActionHeadConfig::default();
+        // Half-way through warmup the branch runs at half its peak, like the rest.
+        let r = branch_rate(&settings(r#", "branch_lr": 1e-3"#), &with_branch, 0.5e-4).unwrap();
+        assert!((r - 0.5e-3).abs() < 1e-15, "{r}");
+        assert_eq!(
+            branch_rate(&settings(r#", "branch_lr": 1e-3"#), &plain, 1e-4),
+            None
+        );
+        assert_eq!(branch_rate(&settings(""), &with_branch, 1e-4), None);
+    }
 
     #[test]
     fn episode_sampling_gives_every_episode_the_same_share() {

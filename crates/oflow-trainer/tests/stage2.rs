@@ -201,6 +201,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             steps,
             batch_size: 4,
             lr: 1e-3,
+            branch_lr: None,
             weight_decay: 1e-5,
             betas: [0.95, 0.999],
             eps: 1e-8,
@@ -396,12 +397,15 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         .unwrap();
     assert_eq!(v0, v1);
 
-    // The trainer does the same through --init, for every variant.
+    // The trainer does the same through --init, for every variant; `oflow`'s new branch at
+    // ten times the rate, on the same schedule.
     for v in [Variant::Oflow, Variant::NoForesight, Variant::NoOa] {
+        let mut cfg = config(v, 3);
+        cfg.train.branch_lr = (v == Variant::Oflow).then_some(1e-2);
         let reports = train(
             tmp.path(),
             0,
-            &config(v, 3),
+            &cfg,
             v.name(),
             PolicyRunOptions {
                 init: Some(plain_file.clone()),
@@ -410,13 +414,31 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         )
         .unwrap();
         assert_eq!(reports.len(), 3, "{}", v.name());
+        for r in &reports {
+            match (r.branch_lr, cfg.train.branch_lr) {
+                (Some(b), Some(_)) => assert!((b - 10.0 * r.lr).abs() < 1e-12, "{r:?}"),
+                (None, None) => {}
+                _ => panic!(
+                    "{}: branch_lr {:?} logged for {r:?}",
+                    v.name(),
+                    cfg.train.branch_lr
+                ),
+            }
+        }
     }
     // A head that read other state indices, or tokens of another VL stand-in, is refused.
     let mut other_state = config(Variant::Oflow, 3);
     other_state.policy.state_indices = Some(vec![0, 1]);
     let mut other_vl = config(Variant::Plain, 3);
     other_vl.policy.vl.position_dim = 4;
+    let mut zero_branch_lr = config(Variant::Oflow, 3);
+    zero_branch_lr.train.branch_lr = Some(0.0);
     for (run, cfg, needles) in [
+        (
+            "zero-branch-lr",
+            &zero_branch_lr,
+            &["train.branch_lr = 0", "positive learning rate"][..],
+        ),
         (
             "other-state",
             &other_state,

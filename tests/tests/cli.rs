@@ -668,6 +668,28 @@ fn factorize_writes_every_level_and_refuses_bad_features() {
     assert!(run.status.success(), "{stderr}");
     assert!(stderr.contains("ms/frame"), "{stderr}");
     let bytes = std::fs::read(&out).unwrap();
+    // The same command again writes the same bytes (metadata included).
+    let again = dir.path().join("again.safetensors");
+    let args = [
+        "factorize",
+        "--features",
+        input_s,
+        "--k",
+        "1,2,4,8",
+        "--iters",
+        "8",
+        "--out",
+    ];
+    let run = oflow(&[&args[..], &[again.to_str().unwrap()]].concat());
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        std::fs::read(&again).unwrap() == bytes,
+        "two runs wrote different bytes"
+    );
     let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     for k in [1usize, 2, 4, 8] {
         assert_eq!(

@@ -653,23 +653,6 @@ fn factorize_writes_every_level_and_refuses_bad_features() {
     let input_s = input.to_str().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("clusters.safetensors");
-    let run = oflow(&[
-        "factorize",
-        "--features",
-        input_s,
-        "--k",
-        "1,2,4,8",
-        "--iters",
-        "8",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "{stderr}");
-    assert!(stderr.contains("ms/frame"), "{stderr}");
-    let bytes = std::fs::read(&out).unwrap();
-    // The same command again writes the same bytes (metadata included).
-    let again = dir.path().join("again.safetensors");
     let args = [
         "factorize",
         "--features",
@@ -680,6 +663,13 @@ fn factorize_writes_every_level_and_refuses_bad_features() {
         "8",
         "--out",
     ];
+    let run = oflow(&[&args[..], &[out.to_str().unwrap()]].concat());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    assert!(stderr.contains("ms/frame"), "{stderr}");
+    let bytes = std::fs::read(&out).unwrap();
+    // The same command again writes the same bytes (metadata included).
+    let again = dir.path().join("again.safetensors");
     let run = oflow(&[&args[..], &[again.to_str().unwrap()]].concat());
     assert!(
         run.status.success(),

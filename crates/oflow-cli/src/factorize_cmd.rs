@@ -190,29 +190,14 @@ fn factorize(args: FactorizeArgs) -> Result<()> {
     Ok(())
 }
 
-/// `safetensors::serialize` with the metadata written in key order. safetensors writes its
-/// metadata map in hash order, which differs from run to run, so the same command would write
-/// different bytes (and file hashes are provenance here). The sorted map has the same entries,
-/// hence the same length, and replaces the hash-ordered one in place.
+/// `safetensors::serialize` with the metadata in key order, so the same command writes the
+/// same bytes.
 fn serialize_sorted<'a>(
     views: Vec<(String, TensorView<'a>)>,
     metadata: BTreeMap<String, String>,
 ) -> Result<Vec<u8>> {
-    const PREFIX: &[u8] = b"{\"__metadata__\":";
-    let sorted = serde_json::to_vec(&metadata)?;
     let mut bytes = safetensors::serialize(views, Some(metadata.into_iter().collect()))?;
-    let start = 8 + PREFIX.len();
-    let region = start..start + sorted.len();
-    let same_entries = bytes.get(region.clone()).is_some_and(|written| {
-        let (mut a, mut b) = (written.to_vec(), sorted.clone());
-        a.sort_unstable();
-        b.sort_unstable();
-        a == b
-    });
-    if bytes.get(8..start) != Some(PREFIX) || !same_entries {
-        bail!("safetensors wrote its header in an unexpected layout; cannot sort its metadata");
-    }
-    bytes[region].copy_from_slice(&sorted);
+    oflow_nn::store::sort_safetensors_metadata(&mut bytes).map_err(|e| anyhow!(e))?;
     Ok(bytes)
 }
 
@@ -353,34 +338,4 @@ fn labeled(panel: Image, text: &str) -> Image {
     draw_text(&mut out, 2, 3, text, [0, 0, 0], 1);
     out.blit(&panel, 0, 14);
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Each `HashMap` draws its own hash seed, so twenty maps of eight keys would not all
-    /// iterate alike: without the sorting these files would differ.
-    #[test]
-    fn metadata_is_written_in_key_order_every_time() {
-        let data = [0u8; 16];
-        let write = || {
-            let view = TensorView::new(Dtype::F32, vec![2, 2], &data).unwrap();
-            let metadata = (0..8)
-                .map(|i| (format!("oflow.key{i}"), format!("value \"{i}\"")))
-                .collect();
-            serialize_sorted(vec![("t".to_string(), view)], metadata).unwrap()
-        };
-        let first = write();
-        assert!((0..20).all(|_| write() == first));
-        let (_, read) = SafeTensors::read_metadata(&first).unwrap();
-        let read = read.metadata().as_ref().unwrap();
-        assert_eq!(read.len(), 8);
-        assert_eq!(read["oflow.key3"], "value \"3\"");
-        let header = String::from_utf8_lossy(&first[8..]);
-        assert!(
-            header.starts_with(r#"{"__metadata__":{"oflow.key0""#),
-            "{header}"
-        );
-    }
 }

@@ -1,7 +1,8 @@
 //! Safetensors plumbing shared by every checkpoint format of the project: serializing a module
-//! with string metadata, reading (and checking) a file's metadata, and readable reports of a
-//! weights load (every problem burn-store's `ApplyResult` records, one sentence per tensor, so
-//! loaders of every model name the offending tensor the same way). It defines no format: kinds,
+//! with string metadata (written in key order, so the same weights give the same bytes),
+//! reading (and checking) a file's metadata, and readable reports of a weights load (every
+//! problem burn-store's `ApplyResult` records, one sentence per tensor, so loaders of every
+//! model name the offending tensor the same way). It defines no format: kinds,
 //! versions and required keys belong to each checkpoint module.
 
 use burn::store::{ApplyError, ApplyResult};
@@ -97,9 +98,41 @@ pub fn to_safetensors<M: burn::module::Module>(
     module
         .save_into(&mut store)
         .map_err(|e| format!("serializing weights: {e}"))?;
-    store
+    let mut bytes = store
         .get_bytes()
-        .map_err(|e| format!("serializing weights: {e}"))
+        .map_err(|e| format!("serializing weights: {e}"))?;
+    sort_safetensors_metadata(&mut bytes)?;
+    Ok(bytes)
+}
+
+/// Rewrite the `__metadata__` of safetensors `bytes` in key order, in place. safetensors
+/// writes its metadata map in hash order, which differs from run to run, so the same command
+/// would write different bytes (and file hashes are provenance here). The sorted map has the
+/// same entries, hence the same length; a file without metadata is left as it is.
+pub fn sort_safetensors_metadata(bytes: &mut [u8]) -> Result<(), String> {
+    const PREFIX: &[u8] = b"{\"__metadata__\":";
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| format!("not a readable safetensors file ({e})"))?;
+    let Some(metadata) = header.metadata() else {
+        return Ok(());
+    };
+    let sorted: std::collections::BTreeMap<_, _> = metadata.iter().collect();
+    let sorted = serde_json::to_vec(&sorted).expect("string maps serialize");
+    let start = 8 + PREFIX.len();
+    let region = start..start + sorted.len();
+    let same_entries = bytes.get(region.clone()).is_some_and(|written| {
+        let (mut a, mut b) = (written.to_vec(), sorted.clone());
+        a.sort_unstable();
+        b.sort_unstable();
+        a == b
+    });
+    if bytes.get(8..start) != Some(PREFIX) || !same_entries {
+        return Err(
+            "safetensors wrote its header in an unexpected layout; cannot sort its metadata".into(),
+        );
+    }
+    bytes[region].copy_from_slice(&sorted);
+    Ok(())
 }
 
 /// The `__metadata__` of safetensors `bytes`, after checking that the header parses and that
@@ -137,5 +170,38 @@ pub fn load_exact<M: burn::module::Module>(
         Ok(())
     } else {
         Err(problems.join("; "))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safetensors::{Dtype, tensor::TensorView};
+    use std::collections::HashMap;
+
+    /// Each `HashMap` draws its own hash seed, so twenty maps of eight keys would not all
+    /// iterate alike: without the sorting these files would differ.
+    #[test]
+    fn metadata_is_written_in_key_order_every_time() {
+        let data = [0u8; 16];
+        let write = || {
+            let view = TensorView::new(Dtype::F32, vec![2, 2], &data).unwrap();
+            let metadata: HashMap<String, String> = (0..8)
+                .map(|i| (format!("oflow.key{i}"), format!("value \"{i}\"")))
+                .collect();
+            let mut bytes = safetensors::serialize([("t", view)], Some(metadata)).unwrap();
+            sort_safetensors_metadata(&mut bytes).unwrap();
+            bytes
+        };
+        let first = write();
+        assert!((0..20).all(|_| write() == first));
+        let read = safetensors_metadata(&first).unwrap();
+        assert_eq!(read.len(), 8);
+        assert_eq!(read["oflow.key3"], "value \"3\"");
+        let header = String::from_utf8_lossy(&first[8..]);
+        assert!(
+            header.starts_with(r#"{"__metadata__":{"oflow.key0""#),
+            "{header}"
+        );
     }
 }

@@ -363,9 +363,10 @@ fn tiny_pipeline_runs_on_the_dinov2_fixture() {
 }
 
 #[test]
-fn tiny_pipeline_runs_on_a_stage0_encoder() {
+fn tiny_pipeline_runs_on_a_stage0_encoder_and_writes_the_same_bytes_twice() {
     let tmp = tempfile::tempdir().unwrap();
     let stage0 = tmp.path().join("encoder");
+    let run = tmp.path().join("run");
     let args = [
         "train-encoder",
         "--config",
@@ -373,7 +374,26 @@ fn tiny_pipeline_runs_on_a_stage0_encoder() {
         "--run-dir",
         s(&stage0),
     ];
-    ok(&args);
+    let stage1_path = tmp.path().join("stage1.toml");
+    // Stage 0, then stage I and II on the trained folder, through the same [encoder] table a
+    // user writes.
+    let all_stages = || {
+        ok(&args);
+        let stage1 = std::fs::read_to_string(config("tiny-dinov2.toml"))
+            .unwrap()
+            .replace(
+                "sim = { tasks = [\"reach\", \"conveyor-pick\"], episodes = 3, seed = 0, image_size = 112 }",
+                &format!("dataset = {:?}", s(&stage0.join("data"))),
+            )
+            .replace(
+                "weights = \"../tests/fixtures/dinov2/registers-tiny\"",
+                &format!("weights = {:?}", s(&stage0.join("encoder"))),
+            );
+        assert!(stage1.contains("dataset =") && stage1.contains("/encoder\""));
+        std::fs::write(&stage1_path, stage1).unwrap();
+        pipeline_on(&run, s(&stage1_path), "oflow")
+    };
+    let policy = all_stages();
     for file in [
         "encoder/config.json",
         "encoder/model.safetensors",
@@ -393,23 +413,87 @@ fn tiny_pipeline_runs_on_a_stage0_encoder() {
     );
     let e = failure(&args);
     assert!(e.contains("--resume"), "{e}");
-    // Stage I and II on the trained folder, through the same [encoder] table a user writes.
-    let stage1 = std::fs::read_to_string(config("tiny-dinov2.toml"))
-        .unwrap()
-        .replace(
-            "sim = { tasks = [\"reach\", \"conveyor-pick\"], episodes = 3, seed = 0, image_size = 112 }",
-            &format!("dataset = {:?}", s(&stage0.join("data"))),
-        )
-        .replace(
-            "weights = \"../tests/fixtures/dinov2/registers-tiny\"",
-            &format!("weights = {:?}", s(&stage0.join("encoder"))),
-        );
-    assert!(stage1.contains("dataset =") && stage1.contains("/encoder\""));
-    let stage1_path = tmp.path().join("stage1.toml");
-    std::fs::write(&stage1_path, stage1).unwrap();
-    let policy = pipeline_on(&tmp.path().join("run"), s(&stage1_path), "oflow");
     let report = eval(&policy, "reach", "1", &[]);
     assert_eq!(report["episodes"], 1);
     let encoder = recorded_encoder(&policy);
     assert_eq!(encoder["kind"], "dinov2");
+
+    // The same commands at the same paths again write the same bytes: the simulator's
+    // dataset, the encoder folder, the latent cache, checkpoints, policies, optimizer states
+    // and figures. Only wall-clock measurements may differ (timing.json, metrics' `*_per_s`).
+    let first = tmp.path().join("first");
+    std::fs::create_dir(&first).unwrap();
+    std::fs::rename(&stage0, first.join("encoder")).unwrap();
+    std::fs::rename(&run, first.join("run")).unwrap();
+    all_stages();
+    let mut compared = 0;
+    for (again, before) in [(&stage0, first.join("encoder")), (&run, first.join("run"))] {
+        compared += same_tree(again, &before);
+    }
+    assert!(compared >= 40, "only {compared} files compared");
+}
+
+/// Assert that `a` and `b` hold the same files with the same bytes, apart from wall-clock
+/// measurements; returns the number of files compared.
+fn same_tree(a: &Path, b: &Path) -> usize {
+    let list = |root: &Path| {
+        let mut files = Vec::new();
+        let mut stack = vec![root.to_path_buf()];
+        while let Some(dir) = stack.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    stack.push(path);
+                } else {
+                    files.push(path.strip_prefix(root).unwrap().to_path_buf());
+                }
+            }
+        }
+        files.sort();
+        files
+    };
+    let files = list(a);
+    assert_eq!(
+        files,
+        list(b),
+        "{} and {}: different files",
+        a.display(),
+        b.display()
+    );
+    for file in &files {
+        let (x, y) = (
+            std::fs::read(a.join(file)).unwrap(),
+            std::fs::read(b.join(file)).unwrap(),
+        );
+        match file.file_name().and_then(|n| n.to_str()) {
+            Some("timing.json") => {}
+            Some("metrics.jsonl") => assert_eq!(
+                without_wall_clock(&x),
+                without_wall_clock(&y),
+                "{}: metrics differ beyond wall-clock fields",
+                a.join(file).display()
+            ),
+            _ => assert!(
+                x == y,
+                "{}: the second run wrote other bytes",
+                a.join(file).display()
+            ),
+        }
+    }
+    files.len()
+}
+
+/// `metrics.jsonl` rows without their throughput fields (`*_per_s`).
+fn without_wall_clock(bytes: &[u8]) -> Vec<Value> {
+    std::str::from_utf8(bytes)
+        .unwrap()
+        .lines()
+        .map(|line| {
+            let mut row: Value = serde_json::from_str(line).unwrap();
+            row.as_object_mut()
+                .unwrap()
+                .retain(|k, _| !k.ends_with("_per_s"));
+            row
+        })
+        .collect()
 }

@@ -83,7 +83,8 @@ pub fn load_weights(
 
 /// The Hugging Face `model.safetensors` bytes of `model`: transformers' key names and layouts
 /// (Linear weights `[out, in]`, LayerNorm `weight`/`bias`), `format = pt` metadata, as
-/// `save_pretrained` writes them.
+/// `save_pretrained` writes them. The metadata is in key order, so the same weights give the
+/// same bytes (the shipped encoder's hash depends on it).
 pub fn hf_safetensors(model: &Dinov2) -> Result<Vec<u8>, EncoderError> {
     let mut store = SafetensorsStore::from_bytes(None)
         .with_to_adapter(BurnToPyTorchAdapter)
@@ -92,9 +93,12 @@ pub fn hf_safetensors(model: &Dinov2) -> Result<Vec<u8>, EncoderError> {
     model
         .save_into(&mut store)
         .map_err(|e| EncoderError::Config(format!("serializing DINOv2 weights: {e}")))?;
-    store
+    let mut bytes = store
         .get_bytes()
-        .map_err(|e| EncoderError::Config(format!("serializing DINOv2 weights: {e}")))
+        .map_err(|e| EncoderError::Config(format!("serializing DINOv2 weights: {e}")))?;
+    oflow_nn::store::sort_safetensors_metadata(&mut bytes)
+        .map_err(|e| EncoderError::Config(format!("serializing DINOv2 weights: {e}")))?;
+    Ok(bytes)
 }
 
 /// Write `DIR/config.json` and `DIR/model.safetensors` (a folder [`load_hf_dir`] and

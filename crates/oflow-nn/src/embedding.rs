@@ -3,7 +3,8 @@
 //! DiT/FAR put cosines first with frequencies `exp(−ln(P)·i/half)`; GR00T's diffusers
 //! `Timesteps(flip_sin_to_cos=True, downscale_freq_shift=1)` divides by `half − 1` instead.
 //! Both are [`SinusoidalConfig`] settings. [`grid_place_code`] is the fixed 2-D code of a
-//! token's place on a grid that the training-free encoder and the VL stand-in attach.
+//! token's place on a grid that the training-free encoder and the VL stand-in attach;
+//! [`place_code`] codes any place in the image (the policy's object tokens).
 
 use burn::module::Module;
 use burn::nn::Linear;
@@ -16,23 +17,34 @@ use crate::init::SeededInit;
 /// `[rows·cols, width]` row-major: per axis (row, then column), `amplitude·sin` and
 /// `amplitude·cos` of `π·2^k·(i + 0.5)/n` for `k < width/4`, so the coarsest frequency spans
 /// the grid once and its cosine is monotonic in the place. `width` should be a multiple of 4
-/// (the remainder is left out).
+/// (the remainder is left out). Each row is [`place_code`] of the cell's centre.
 pub fn grid_place_code(rows: usize, cols: usize, width: usize, amplitude: f64) -> Vec<f32> {
-    let f = width / 4;
-    let mut out = Vec::with_capacity(rows * cols * 4 * f);
+    let mut out = Vec::with_capacity(rows * cols * width / 4 * 4);
     for r in 0..rows {
         for c in 0..cols {
-            for (i, n) in [(r, rows), (c, cols)] {
-                let x = (i as f64 + 0.5) / n as f64;
-                for k in 0..f {
-                    let w = std::f64::consts::PI * (1u64 << k) as f64;
-                    out.push((amplitude * (w * x).sin()) as f32);
-                    out.push((amplitude * (w * x).cos()) as f32);
-                }
-            }
+            let place = [
+                (r as f64 + 0.5) / rows as f64,
+                (c as f64 + 0.5) / cols as f64,
+            ];
+            place_code(place, width, amplitude, &mut out);
         }
     }
     out
+}
+
+/// Append the code of one place `[y, x]` in `[0, 1]²` (row, then column, as fractions of
+/// the image) to `out`: per axis `amplitude·sin` and `amplitude·cos` of `π·2^k·v` for
+/// `k < width/4`; `width/4·4` values in all. The code of a place between grid cells lies
+/// between theirs, so it also says where a region (a cluster's mean patch) is.
+pub fn place_code(place: [f64; 2], width: usize, amplitude: f64, out: &mut Vec<f32>) {
+    let f = width / 4;
+    for v in place {
+        for k in 0..f {
+            let w = std::f64::consts::PI * (1u64 << k) as f64;
+            out.push((amplitude * (w * v).sin()) as f32);
+            out.push((amplitude * (w * v).cos()) as f32);
+        }
+    }
 }
 
 /// Sinusoidal feature settings.
@@ -158,6 +170,24 @@ mod tests {
             .unwrap();
         // freq_shift 1: freqs exp(-ln(1e4)·i/1) = 1, 1e-4.
         assert!((g[0] - 2f32.sin()).abs() < 1e-6 && (g[1] - 2e-4f32.sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn place_code_matches_the_formula_and_the_grid_code_at_cell_centres() {
+        let mut code = Vec::new();
+        // Width 8: two frequencies (π, 2π) per axis; y = 0.5, x = 0.25, amplitude 2.
+        place_code([0.5, 0.25], 8, 2.0, &mut code);
+        let h = std::f32::consts::FRAC_1_SQRT_2 * 2.0;
+        let expect = [2.0, 0.0, 0.0, -2.0, h, h, 2.0, 0.0];
+        for (g, w) in code.iter().zip(expect) {
+            assert!((g - w).abs() < 1e-6, "{code:?}");
+        }
+        assert_eq!(code.len(), 8);
+        // Cell (1, 0) of a 2×4 grid has its centre at y = 0.75, x = 0.125.
+        let grid = grid_place_code(2, 4, 8, 1.5);
+        let mut cell = Vec::new();
+        place_code([0.75, 0.125], 8, 1.5, &mut cell);
+        assert_eq!(grid[4 * 8..5 * 8], cell[..]);
     }
 
     #[test]

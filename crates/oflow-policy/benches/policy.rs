@@ -62,6 +62,7 @@ fn spec(size: &Size) -> PolicySpec {
         action_dim: 3,
         embodiment: 0,
         observation: Default::default(),
+        object_place_dim: 0,
     };
     spec.head.objects = spec.object_branch();
     spec

@@ -10,6 +10,7 @@ use oflow_action_expert::ObjectTokens;
 use oflow_vl::{StandIn, VlTokens};
 use rand_chacha::ChaCha8Rng;
 
+use crate::objects::{append_places, patch_place};
 use crate::{ForesightObjects, ObservationSource, PolicyError, PolicySpec, Variant};
 
 /// Time spent in the frozen stages of one call, in milliseconds.
@@ -27,6 +28,8 @@ pub struct Conditioner {
     variant: Variant,
     grid: [usize; 2],
     patch_pool: usize,
+    /// Width of the place code on every object token (0: none).
+    object_place_dim: usize,
     vl: StandIn,
     objects: Option<ForesightObjects>,
     /// The privileged diagnostic masks the image tokens out.
@@ -52,8 +55,11 @@ impl Conditioner {
             variant: spec.variant,
             grid: spec.grid,
             patch_pool: spec.patch_pool,
+            object_place_dim: spec.object_place_dim,
             vl: StandIn::new(spec.vl.clone(), device),
-            objects,
+            objects: objects
+                .map(|o| o.with_place_code(spec.object_place_dim))
+                .transpose()?,
             image_tokens: spec.observation == ObservationSource::Camera,
         })
     }
@@ -125,7 +131,7 @@ impl Conditioner {
                 let frames = objects.rollout_raw(latents, rng)?;
                 timings.foresight_ms = elapsed_ms4(start, &frames);
                 let start = Instant::now();
-                let t = pooled_patches(frames, self.grid, self.patch_pool);
+                let t = pooled_patches(frames, self.grid, self.patch_pool, self.object_place_dim)?;
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }
@@ -134,15 +140,22 @@ impl Conditioner {
     }
 }
 
-/// `no-oa`'s tokens: every predicted patch, average-pooled over `pool × pool` patches.
+/// `no-oa`'s tokens: every predicted patch, average-pooled over `pool × pool` patches, with
+/// the `place_dim`-wide code of each pooled cell's centre appended when `place_dim > 0`
+/// ([`append_places`]).
 ///
 /// # Shapes
-/// `frames`: `[B, M, rows·cols, C]` → `[B, M·(rows/pool)·(cols/pool), C]`, level 0.
-pub fn pooled_patches(frames: Tensor<4>, grid: [usize; 2], pool: usize) -> ObjectTokens {
+/// `frames`: `[B, M, rows·cols, C]` → `[B, M·(rows/pool)·(cols/pool), C + place_dim]`, level 0.
+pub fn pooled_patches(
+    frames: Tensor<4>,
+    grid: [usize; 2],
+    pool: usize,
+    place_dim: usize,
+) -> Result<ObjectTokens, PolicyError> {
     let [b, m, _, c] = frames.dims();
     let [rows, cols] = grid;
     let (r, q) = (rows / pool, cols / pool);
-    let tokens = if pool == 1 {
+    let mut tokens = if pool == 1 {
         frames.reshape([b, m * rows * cols, c])
     } else {
         frames
@@ -152,11 +165,17 @@ pub fn pooled_patches(frames: Tensor<4>, grid: [usize; 2], pool: usize) -> Objec
             .reshape([b, m * r * q, c])
     };
     let per = r * q;
-    ObjectTokens {
+    if place_dim > 0 {
+        // A pooled cell's centre is a patch centre of the coarser grid.
+        let cells: Vec<[f64; 2]> = (0..per).map(|i| patch_place(i, [r, q])).collect();
+        let places: Vec<[f64; 2]> = (0..b * m).flat_map(|_| cells.iter().copied()).collect();
+        tokens = append_places(tokens, &places, place_dim)?;
+    }
+    Ok(ObjectTokens {
         tokens,
         frames: (0..m).flat_map(|f| std::iter::repeat_n(f, per)).collect(),
         levels: vec![0; m * per],
-    }
+    })
 }
 
 // Reading one value waits for the backend, so a timing covers the work, not its enqueueing.
@@ -181,12 +200,28 @@ mod tests {
         // One sample, 2 frames, a 2x2 grid, width 1: values 0..8.
         let values: Vec<f32> = (0..8).map(|v| v as f32).collect();
         let frames = Tensor::<4>::from_data(TensorData::new(values, [1, 2, 4, 1]), &device);
-        let pooled = pooled_patches(frames.clone(), [2, 2], 2);
+        let pooled = pooled_patches(frames.clone(), [2, 2], 2, 0).unwrap();
         let got: Vec<f32> = pooled.tokens.into_data().try_to_vec().unwrap();
         assert_eq!(got, vec![1.5, 5.5]);
         assert_eq!((pooled.frames, pooled.levels), (vec![0, 1], vec![0, 0]));
-        let all = pooled_patches(frames, [2, 2], 1);
+        let all = pooled_patches(frames.clone(), [2, 2], 1, 0).unwrap();
         assert_eq!(all.tokens.dims(), [1, 8, 1]);
         assert_eq!(all.frames, vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        // With a place code every pooled cell carries the code of its centre, scaled by the
+        // token's standard deviation over its channels: patch values (v, −v) have std |v|.
+        let values: Vec<f32> = (1..=4).flat_map(|v| [v as f32, -(v as f32)]).collect();
+        let frames = Tensor::<4>::from_data(TensorData::new(values, [1, 1, 4, 2]), &device);
+        let placed = pooled_patches(frames, [2, 2], 1, 4).unwrap();
+        assert_eq!(placed.tokens.dims(), [1, 4, 6]);
+        let got: Vec<f32> = placed.tokens.into_data().try_to_vec().unwrap();
+        for (i, token) in got.chunks(6).enumerate() {
+            let v = (i + 1) as f64;
+            let mut want = vec![v as f32, -v as f32];
+            let place = [(i / 2) as f64 * 0.5 + 0.25, (i % 2) as f64 * 0.5 + 0.25];
+            oflow_nn::embedding::place_code(place, 4, v, &mut want);
+            for (g, w) in token.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-5, "token {i}: {token:?} vs {want:?}");
+            }
+        }
     }
 }

@@ -46,7 +46,7 @@ mod policy;
 mod spec;
 
 pub use conditioner::{Conditioner, FrozenTimings, pooled_patches};
-pub use objects::ForesightObjects;
+pub use objects::{ForesightObjects, append_places, patch_place};
 pub use policy::{Inference, Latency, LoadOptions, Policy, PolicyInput};
 pub use spec::{ForesightSpec, MinMax, Normalization, ObservationSource, PolicySpec, Variant};
 

@@ -1,4 +1,6 @@
-//! Object tokens from the frozen foresight model and the factorizer.
+//! Object tokens from the frozen foresight model and the factorizer, optionally with the
+//! place code of each token's region appended (**\[ours\]**, `object_place_dim`). It does not
+//! train anything or know about datasets.
 
 use std::path::Path;
 
@@ -6,6 +8,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use oflow_action_expert::ObjectTokens;
 use oflow_factorization::{Factorizer, FactorizerConfig};
 use oflow_foresight::{Foresight, RolloutConfig, checkpoint};
+use oflow_nn::embedding::place_code;
 use rand_chacha::ChaCha8Rng;
 
 use crate::PolicyError;
@@ -18,6 +21,8 @@ pub struct ForesightObjects {
     mean: Vec<f32>,
     std: Vec<f32>,
     factorizer: Factorizer,
+    /// Width of the place code appended to each prototype (0: none).
+    place_dim: usize,
 }
 
 impl ForesightObjects {
@@ -44,7 +49,25 @@ impl ForesightObjects {
             mean,
             std,
             factorizer: factorizer.init()?,
+            place_dim: 0,
         })
+    }
+
+    /// Append to every prototype a `width`-wide code of its cluster's place: the mean row and
+    /// column of its patches ([`append_places`]). 0 turns it off.
+    pub fn with_place_code(mut self, width: usize) -> Result<Self, PolicyError> {
+        if !width.is_multiple_of(4) {
+            return Err(PolicyError::Config(format!(
+                "object_place_dim = {width} must be a multiple of 4"
+            )));
+        }
+        self.place_dim = width;
+        Ok(self)
+    }
+
+    /// Width of the appended place code (0: none).
+    pub fn place_dim(&self) -> usize {
+        self.place_dim
     }
 
     /// Load a stage-I checkpoint (its model, rollout settings and `oflow.normalization`).
@@ -145,11 +168,45 @@ impl ForesightObjects {
         b: usize,
         m: usize,
     ) -> Result<ObjectTokens, PolicyError> {
-        let c = frames.dims()[2];
+        let l = frames.dims()[1];
         let out = self.factorizer.forward(frames)?;
         let k = out.token_levels.len();
+        let mut prototypes = out.prototypes.clone();
+        if self.place_dim > 0 {
+            let grid = self.model.config().grid;
+            // Places in token order: frame by frame, level by level, cluster by cluster.
+            let mut places = vec![[0.5, 0.5]; b * m * k];
+            let mut offset = 0;
+            for level in &out.levels {
+                let assignments: Vec<i64> = level
+                    .assignments
+                    .clone()
+                    .into_data()
+                    .convert::<i64>()
+                    .try_to_vec::<i64>()
+                    .map_err(|e| PolicyError::Shape(format!("cluster assignments: {e:?}")))?;
+                for (frame, labels) in assignments.chunks_exact(l).enumerate() {
+                    let mut sums = vec![[0.0f64; 3]; level.k];
+                    for (patch, &label) in labels.iter().enumerate() {
+                        let [row, col] = patch_place(patch, grid);
+                        let s = &mut sums[label as usize];
+                        s[0] += row;
+                        s[1] += col;
+                        s[2] += 1.0;
+                    }
+                    for (cluster, [rows, cols, n]) in sums.into_iter().enumerate() {
+                        if n > 0.0 {
+                            places[frame * k + offset + cluster] = [rows / n, cols / n];
+                        }
+                    }
+                }
+                offset += level.k;
+            }
+            prototypes = append_places(prototypes, &places, self.place_dim)?;
+        }
+        let width = prototypes.dims()[2];
         Ok(ObjectTokens {
-            tokens: out.prototypes.reshape([b, m * k, c]),
+            tokens: prototypes.reshape([b, m * k, width]),
             frames: (0..m).flat_map(|f| std::iter::repeat_n(f, k)).collect(),
             levels: (0..m)
                 .flat_map(|_| out.token_levels.iter().copied())
@@ -173,6 +230,57 @@ impl ForesightObjects {
         let t = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [1, 1, c]), device);
         (t(&self.mean), t(&self.std))
     }
+}
+
+/// The centre of patch `index` of a row-major `grid` as fractions of the image, `[y, x]`.
+pub fn patch_place(index: usize, grid: [usize; 2]) -> [f64; 2] {
+    let [rows, cols] = grid;
+    [
+        ((index / cols) as f64 + 0.5) / rows as f64,
+        ((index % cols) as f64 + 0.5) / cols as f64,
+    ]
+}
+
+/// **\[ours\]** Append to every token the `width`-wide [`place_code`] of its place, scaled by
+/// the token's own standard deviation over its channels, so that after the branch's
+/// LayerNorm the place weighs about as much per channel as the features do, whatever the
+/// encoder's scale.
+///
+/// # Shapes
+/// `tokens`: `[B, N, C]`, `places`: `B·N` places `[y, x]` in `[0, 1]²` → `[B, N, C + width]`.
+pub fn append_places(
+    tokens: Tensor<3>,
+    places: &[[f64; 2]],
+    width: usize,
+) -> Result<Tensor<3>, PolicyError> {
+    let [b, n, c] = tokens.dims();
+    if places.len() != b * n || !width.is_multiple_of(4) {
+        return Err(PolicyError::Shape(format!(
+            "{} places and a code of width {width} for object tokens [{b}, {n}, {c}]: expected one place per token and a width that is a multiple of 4",
+            places.len()
+        )));
+    }
+    let device = tokens.device();
+    let values: Vec<f32> = tokens
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| PolicyError::Shape(format!("object tokens: {e:?}")))?;
+    let mut out = Vec::with_capacity(b * n * (c + width));
+    for (token, place) in values.chunks_exact(c).zip(places) {
+        let mean = token.iter().map(|v| *v as f64).sum::<f64>() / c as f64;
+        let var = token
+            .iter()
+            .map(|v| (*v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / c as f64;
+        out.extend_from_slice(token);
+        place_code(*place, width, var.sqrt(), &mut out);
+    }
+    Ok(Tensor::from_data(
+        TensorData::new(out, [b, n, c + width]),
+        &device,
+    ))
 }
 
 #[cfg(test)]
@@ -242,6 +350,57 @@ mod tests {
         let now = objects.current(current).unwrap();
         assert_eq!(now.tokens.dims(), [2, 3, 4]);
         assert_eq!((now.frames, now.levels), (vec![0, 0, 0], vec![0, 1, 1]));
+    }
+
+    #[test]
+    fn each_prototype_carries_the_code_of_its_clusters_mean_patch() {
+        let device = Device::flex();
+        let model = tiny().init_seeded(3, &device).unwrap();
+        let objects = ForesightObjects::new(
+            model,
+            RolloutConfig::default(),
+            vec![0.0; 4],
+            vec![1.0; 4],
+            FactorizerConfig {
+                levels: vec![1, 2],
+                ..Default::default()
+            },
+        )
+        .unwrap()
+        .with_place_code(4)
+        .unwrap();
+        // 2×3 grid: the left column (patches 0 and 3) shows one thing, the rest another.
+        let (a, b) = ([10.0f32, 0.0, 2.0, 4.0], [1.0f32, 3.0, 0.0, 0.0]);
+        let frame: Vec<f32> = (0..6)
+            .flat_map(|p| if p % 3 == 0 { a } else { b })
+            .collect();
+        let current = Tensor::<3>::from_data(TensorData::new(frame, [1, 6, 4]), &device);
+        let tokens = objects.current(current).unwrap();
+        assert_eq!(tokens.tokens.dims(), [1, 3, 8]);
+        let got: Vec<f32> = tokens.tokens.into_data().try_to_vec().unwrap();
+        let mean_all: Vec<f32> = (0..4).map(|i| (2.0 * a[i] + 4.0 * b[i]) / 6.0).collect();
+        // K = 1: the whole frame, centred; K = 2, largest first: the four right patches
+        // (mean column (0.5 + 0.833…)/2), then the left column.
+        let expected = [
+            (mean_all, [0.5, 0.5]),
+            (b.to_vec(), [0.5, 2.0 / 3.0]),
+            (a.to_vec(), [0.5, 1.0 / 6.0]),
+        ];
+        for (token, (prototype, place)) in got.chunks(8).zip(expected) {
+            let mean = prototype.iter().sum::<f32>() as f64 / 4.0;
+            let std = (prototype
+                .iter()
+                .map(|v| (*v as f64 - mean).powi(2))
+                .sum::<f64>()
+                / 4.0)
+                .sqrt();
+            let mut want = prototype.clone();
+            place_code(place, 4, std, &mut want);
+            for (g, w) in token.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-4, "{token:?} vs {want:?}");
+            }
+        }
+        assert!(objects.clone().with_place_code(6).is_err());
     }
 
     #[test]

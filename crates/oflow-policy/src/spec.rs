@@ -166,6 +166,18 @@ pub struct PolicySpec {
     /// [`ObservationSource`]). Files written before this field existed are camera policies.
     #[serde(default, skip_serializing_if = "is_camera")]
     pub observation: ObservationSource,
+    /// **\[ours\]** Width of the place code appended to every object token (0: the paper's
+    /// prototypes alone; a multiple of 4). A prototype is a mean of patch features and says
+    /// what a region looks like, not where it is; with this each token also carries
+    /// [`oflow_nn::embedding::place_code`] of its place (a cluster's mean patch, a pooled
+    /// cell's centre), so the predicted frames' tokens can say where the objects will be.
+    /// `plain` has no object tokens and ignores it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub object_place_dim: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 fn is_camera(o: &ObservationSource) -> bool {
@@ -175,7 +187,7 @@ fn is_camera(o: &ObservationSource) -> bool {
 impl PolicySpec {
     /// The object branch the head needs for this variant.
     pub fn object_branch(&self) -> Option<ObjectBranchConfig> {
-        let latent_dim = self.vl.encoder_dim;
+        let latent_dim = self.vl.encoder_dim + self.object_place_dim;
         let frames = self.foresight.as_ref().map_or(1, |f| f.rollout.frames);
         match self.variant {
             Variant::Plain => None,
@@ -249,6 +261,12 @@ impl PolicySpec {
             return bad(format!(
                 "embodiment = {} must be below head.max_num_embodiments = {}",
                 self.embodiment, self.head.max_num_embodiments
+            ));
+        }
+        if !self.object_place_dim.is_multiple_of(4) {
+            return bad(format!(
+                "object_place_dim = {} must be a multiple of 4 (a sine and a cosine per axis and frequency)",
+                self.object_place_dim
             ));
         }
         if self.patch_pool == 0
@@ -422,6 +440,7 @@ mod tests {
             action_dim: 2,
             embodiment: 0,
             observation: Default::default(),
+            object_place_dim: 0,
         };
         let stats = MinMax {
             min: vec![0.0, 0.0, 0.0],
@@ -439,6 +458,13 @@ mod tests {
         let err = spec.validate().unwrap_err().to_string();
         assert!(
             err.contains("state_indices = [3]") && err.contains("3 state entries"),
+            "{err}"
+        );
+        spec.state_indices = None;
+        spec.object_place_dim = 6;
+        let err = spec.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("object_place_dim = 6") && err.contains("multiple of 4"),
             "{err}"
         );
     }

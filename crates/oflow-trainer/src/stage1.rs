@@ -277,9 +277,7 @@ pub(crate) fn commit_checkpoint(
     optim: &ModuleOptimizer,
     train_weights_sha256: Option<String>,
 ) -> Result<(), TrainError> {
-    let state = optim
-        .into_bytes()
-        .map_err(|e| TrainError::Config(format!("serializing optimizer state: {e:?}")))?;
+    let state = optimizer_bytes(optim)?;
     write_atomic(&dir.join(checkpoint.0), checkpoint.1)?;
     write_atomic(&dir.join(OPTIMIZER_FILE), &state)?;
     let record = TrainerState {
@@ -295,6 +293,29 @@ pub(crate) fn commit_checkpoint(
             .as_bytes(),
     )?;
     Ok(())
+}
+
+/// The optimizer state as burnpack bytes, its tensors laid out in name order. burn collects
+/// them from a hash map, in an order that changes from run to run, so the same training
+/// would write different bytes (and `optimizer_sha256` is provenance). Re-laying them keeps
+/// every tensor, scalar and metadata entry, and burn reads the result as it reads its own.
+pub(crate) fn optimizer_bytes(optim: &ModuleOptimizer) -> Result<Vec<u8>, TrainError> {
+    let fail = |e: String| TrainError::Config(format!("serializing optimizer state: {e}"));
+    let bytes = optim.into_bytes().map_err(|e| fail(format!("{e:?}")))?;
+    let reader = burn_pack::Reader::from_bytes(bytes).map_err(|e| fail(format!("{e:?}")))?;
+    let scalars = reader.scalars().clone();
+    let metadata = reader.metadata().clone();
+    // `into_tensors` yields the tensors in name order (the header's sorted map).
+    let tensors = reader.into_tensors().map_err(|e| fail(format!("{e:?}")))?;
+    let mut writer = burn_pack::Writer::new(tensors);
+    for (key, value) in &scalars {
+        writer = writer.with_scalar(key, *value);
+    }
+    for (key, value) in &metadata {
+        writer = writer.with_metadata(key, value);
+    }
+    let bytes = writer.into_bytes().map_err(|e| fail(format!("{e:?}")))?;
+    Ok(bytes.to_vec())
 }
 
 /// Read the state file of a run folder and the checkpoint and optimizer files it vouches for,

@@ -99,6 +99,14 @@ pub struct PolicyTemplate {
     /// masked (variant `plain` only).
     #[serde(default)]
     pub observation: ObservationSource,
+    /// **\[ours\]** Width of the place code appended to every object token (default 0: the
+    /// paper's prototypes alone; see `PolicySpec::object_place_dim`). `plain` ignores it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub object_place_dim: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 /// Optimization settings of stage II (`[train]`); defaults are GR00T's fine-tuning recipe.
@@ -560,6 +568,7 @@ pub fn resolve_spec(
         action_dim: data.action_dim,
         embodiment: template.embodiment,
         observation: data.observation,
+        object_place_dim: template.object_place_dim,
     };
     if template.observation != data.observation {
         return Err(TrainError::Config(format!(

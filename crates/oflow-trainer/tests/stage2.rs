@@ -196,6 +196,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             embodiment: 0,
             state_indices: None,
             observation: Default::default(),
+            object_place_dim: 0,
         },
         train: PolicyTrainSettings {
             steps,
@@ -398,10 +399,11 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     assert_eq!(v0, v1);
 
     // The trainer does the same through --init, for every variant; `oflow`'s new branch at
-    // ten times the rate, on the same schedule.
+    // ten times the rate, on the same schedule; the ablations' tokens with a place code.
     for v in [Variant::Oflow, Variant::NoForesight, Variant::NoOa] {
         let mut cfg = config(v, 3);
         cfg.train.branch_lr = (v == Variant::Oflow).then_some(1e-2);
+        cfg.policy.object_place_dim = if v == Variant::Oflow { 0 } else { 4 };
         let reports = train(
             tmp.path(),
             0,
@@ -425,6 +427,18 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
                 ),
             }
         }
+        let (header, _) =
+            checkpoint::load(&tmp.path().join(v.name()).join(POLICY_FILE), &device).unwrap();
+        let width = header.spec.head.objects.map(|o| o.latent_dim);
+        assert_eq!(
+            (header.spec.object_place_dim, width),
+            (
+                cfg.policy.object_place_dim,
+                Some(8 + cfg.policy.object_place_dim)
+            ),
+            "{}",
+            v.name()
+        );
     }
     // A head that read other state indices, or tokens of another VL stand-in, is refused.
     let mut other_state = config(Variant::Oflow, 3);

@@ -229,6 +229,55 @@ fn bad_input_gets_one_line_errors() {
         !std::path::Path::new(&out).exists(),
         "failed commands leave no output"
     );
+
+    // A metadata value of the wrong type or range names its field, the value and what was
+    // expected (not just "invalid JSON").
+    let good = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/lerobot/v2.1");
+    for (file, from, to, needles) in [
+        (
+            "info.json",
+            "\"total_frames\": ",
+            "\"total_frames\": -3, \"was\": ",
+            &[
+                "info.json",
+                "field `total_frames`",
+                "integer `-3`",
+                "expected usize",
+            ][..],
+        ),
+        (
+            "episodes.jsonl",
+            "\"length\": 7",
+            "\"length\": \"seven\"",
+            &[
+                "episodes.jsonl on line 2",
+                "field `length`",
+                "string \"seven\"",
+            ][..],
+        ),
+    ] {
+        let root = dir.path().join(format!("bad-{file}"));
+        copy_tree(&good, &root);
+        let path = root.join("meta").join(file);
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains(from), "{file} has no {from}");
+        std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
+        let err = err_line(&["dataset", "inspect", root.to_str().unwrap()]);
+        assert!(needles.iter().all(|n| err.contains(n)), "{file}: {err}");
+    }
+}
+
+fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let path = entry.unwrap().path();
+        let target = to.join(path.file_name().unwrap());
+        if path.is_dir() {
+            copy_tree(&path, &target);
+        } else {
+            std::fs::copy(&path, &target).unwrap();
+        }
+    }
 }
 
 #[test]

@@ -517,9 +517,12 @@ fn load_checkpoint(
             .cloned()
             .ok_or_else(|| anyhow!("{}: oflow.config has no '{key}'", path.display()))
     };
-    let rollout: RolloutConfig = serde_json::from_value(field("rollout")?)?;
-    let train: TrainSettings = serde_json::from_value(field("train")?)?;
-    let mut spec: EncoderSpec = serde_json::from_value(field("encoder")?)?;
+    let rollout: RolloutConfig = oflow_core::config::from_json_value(field("rollout")?)
+        .map_err(|e| anyhow!("{}: oflow.config.rollout: {e}", path.display()))?;
+    let train: TrainSettings = oflow_core::config::from_json_value(field("train")?)
+        .map_err(|e| anyhow!("{}: oflow.config.train: {e}", path.display()))?;
+    let mut spec: EncoderSpec = oflow_core::config::from_json_value(field("encoder")?)
+        .map_err(|e| anyhow!("{}: oflow.config.encoder: {e}", path.display()))?;
     if let (Some(dir), EncoderSpec::Dinov2 { weights, .. }) = (encoder_weights, &mut spec) {
         *weights = dir.clone();
     }
@@ -551,8 +554,10 @@ fn load_checkpoint(
         rollout,
         stride: train.stride,
         encoder,
-        mean: serde_json::from_value(norm["mean"].clone())?,
-        std: serde_json::from_value(norm["std"].clone())?,
+        mean: oflow_core::config::from_json_value(norm["mean"].clone())
+            .map_err(|e| anyhow!("{}: oflow.normalization.mean: {e}", path.display()))?,
+        std: oflow_core::config::from_json_value(norm["std"].clone())
+            .map_err(|e| anyhow!("{}: oflow.normalization.std: {e}", path.display()))?,
         weights: metadata
             .get(oflow_trainer::stage1::KEY_WEIGHTS)
             .cloned()

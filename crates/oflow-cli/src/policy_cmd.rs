@@ -240,8 +240,8 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
                         .map(String::as_str)
                         .unwrap_or("{}"),
                 )?;
-                serde_json::from_value(stage1["encoder"].clone())
-                    .with_context(|| format!("{}: oflow.config.encoder", path.display()))?
+                oflow_core::config::from_json_value(stage1["encoder"].clone())
+                    .map_err(|e| anyhow::anyhow!("{}: oflow.config.encoder: {e}", path.display()))?
             }
             (None, None) => unreachable!("checked above"),
         };

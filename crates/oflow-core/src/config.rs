@@ -52,6 +52,34 @@ pub fn parse_toml<T: DeserializeOwned>(text: &str, origin: &Path) -> Result<T, C
     })
 }
 
+/// Parse JSON text into `T`. The error names the field (a path such as
+/// `features.observation.state.shape[0]`), what was found and what was expected, and the line
+/// and column: serde_json's own message says what but not which field.
+pub fn parse_json<T: DeserializeOwned>(text: &str) -> Result<T, String> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let value = serde_path_to_error::deserialize(&mut de).map_err(field_message)?;
+    de.end().map_err(|e| format!("invalid JSON: {e}"))?;
+    Ok(value)
+}
+
+/// [`parse_json`] for an already parsed JSON value (e.g. one section of checkpoint metadata);
+/// the field path is relative to `value`.
+pub fn from_json_value<T: DeserializeOwned>(value: serde_json::Value) -> Result<T, String> {
+    serde_path_to_error::deserialize(value).map_err(field_message)
+}
+
+fn field_message(e: serde_path_to_error::Error<serde_json::Error>) -> String {
+    let path = e.path().to_string();
+    let inner = e.into_inner();
+    match inner.classify() {
+        serde_json::error::Category::Syntax | serde_json::error::Category::Eof => {
+            format!("invalid JSON: {inner}")
+        }
+        _ if path == "." => inner.to_string(),
+        _ => format!("field `{path}`: {inner}"),
+    }
+}
+
 /// Serialize a resolved config, e.g. to save it beside a run or inside a checkpoint.
 pub fn to_toml_string<T: serde::Serialize>(value: &T) -> Result<String, ConfigError> {
     toml::to_string_pretty(value).map_err(|e| ConfigError::Serialize(e.to_string()))
@@ -67,6 +95,59 @@ mod tests {
         steps: u32,
         #[serde(default)]
         name: String,
+    }
+
+    #[test]
+    fn json_errors_name_the_field_the_value_and_the_expectation() {
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Feature {
+            shape: Vec<usize>,
+        }
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Info {
+            total_frames: usize,
+            features: std::collections::BTreeMap<String, Feature>,
+        }
+        let err = parse_json::<Info>(r#"{"total_frames": -3, "features": {}}"#).unwrap_err();
+        assert!(
+            err.starts_with("field `total_frames`: invalid value: integer `-3`, expected usize"),
+            "{err}"
+        );
+        let err = parse_json::<Info>(
+            "{\"total_frames\": 3,\n \"features\": {\"action\": {\"shape\": [2, \"x\"]}}}",
+        )
+        .unwrap_err();
+        assert!(
+            err.contains("field `features.action.shape[1]`")
+                && err.contains("invalid type: string \"x\"")
+                && err.contains("line 2"),
+            "{err}"
+        );
+        // Syntax errors and trailing text have no field; serde_json's message stays.
+        assert!(
+            parse_json::<Info>("{")
+                .unwrap_err()
+                .starts_with("invalid JSON: EOF")
+        );
+        assert!(
+            parse_json::<Vec<u8>>("[1] x")
+                .unwrap_err()
+                .starts_with("invalid JSON: trailing characters")
+        );
+        let value = serde_json::json!({"total_frames": 1, "features": {"a": {"shape": -1}}});
+        let err = from_json_value::<Info>(value).unwrap_err();
+        assert!(
+            err.starts_with("field `features.a.shape`: invalid type"),
+            "{err}"
+        );
+        assert_eq!(
+            parse_json::<Info>(r#"{"total_frames": 2, "features": {}}"#)
+                .unwrap()
+                .total_frames,
+            2
+        );
     }
 
     #[test]

@@ -46,14 +46,15 @@ pub enum DataError {
         /// The dataset root.
         root: PathBuf,
     },
-    /// A JSON metadata file is malformed.
-    #[error("{path}: invalid JSON{line}: {message}")]
+    /// A JSON metadata file is malformed or holds a value of the wrong type or range.
+    #[error("{path}{line}: {message}")]
     Json {
         /// The file.
         path: PathBuf,
         /// " on line N" for JSON-lines files.
         line: String,
-        /// serde's message.
+        /// What is wrong: `invalid JSON: …` for text that does not parse, else the field,
+        /// the value found and what was expected (`field `total_frames`: invalid value: …`).
         message: String,
     },
     /// `codebase_version` is not one this crate reads.

@@ -158,7 +158,7 @@ fn read_json_file(path: &Path) -> Result<serde_json::Value, DataError> {
     serde_json::from_str(&text).map_err(|e| DataError::Json {
         path: path.to_path_buf(),
         line: String::new(),
-        message: e.to_string(),
+        message: format!("invalid JSON: {e}"),
     })
 }
 
@@ -177,10 +177,10 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| DataError::Json {
+            oflow_core::config::parse_json(l).map_err(|message| DataError::Json {
                 path: path.to_path_buf(),
                 line: format!(" on line {}", i + 1),
-                message: e.to_string(),
+                message,
             })
         })
         .collect()
@@ -422,11 +422,12 @@ impl LeRobotDataset {
             });
         }
         let value = read_json_file(&info_path)?;
-        let info: InfoJson = serde_json::from_value(value).map_err(|e| DataError::Json {
-            path: info_path.clone(),
-            line: String::new(),
-            message: e.to_string(),
-        })?;
+        let info: InfoJson =
+            oflow_core::config::from_json_value(value).map_err(|message| DataError::Json {
+                path: info_path.clone(),
+                line: String::new(),
+                message,
+            })?;
         let version = match info.codebase_version.as_str() {
             "v2.1" | "v2.0" => Version::V2_1,
             "v3.0" => Version::V3_0,

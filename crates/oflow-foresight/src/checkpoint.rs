@@ -61,7 +61,8 @@ fn model_config(config_json: &str) -> Result<ForesightConfig, String> {
     let model = value
         .get("model")
         .ok_or_else(|| format!("{KEY_CONFIG} has no 'model' table"))?;
-    serde_json::from_value(model.clone()).map_err(|e| format!("{KEY_CONFIG}.model: {e}"))
+    oflow_core::config::from_json_value(model.clone())
+        .map_err(|e| format!("{KEY_CONFIG}.model: {e}"))
 }
 
 /// Read the metadata of a checkpoint file without loading weights.

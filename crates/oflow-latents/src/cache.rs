@@ -121,7 +121,7 @@ impl LatentCache {
             )));
         }
         let manifest: CacheManifest =
-            serde_json::from_value(value).map_err(|e| manifest_err(e.to_string()))?;
+            oflow_core::config::from_json_value(value).map_err(manifest_err)?;
         if manifest.channel_mean.len() != manifest.dim || manifest.channel_std.len() != manifest.dim
         {
             return Err(manifest_err(format!(

@@ -247,7 +247,7 @@ impl ShardReader {
         let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
             .map_err(|e| shard_err(path, format!("header is not valid JSON: {e}")))?;
         let metadata = match header.get("__metadata__") {
-            Some(m) => serde_json::from_value(m.clone())
+            Some(m) => oflow_core::config::from_json_value(m.clone())
                 .map_err(|e| shard_err(path, format!("__metadata__: {e}")))?,
             None => BTreeMap::new(),
         };
@@ -262,7 +262,7 @@ impl ShardReader {
                 format!("no tensor '{name}' (has: {})", names.join(", ")),
             )
         })?;
-        let entry: TensorEntry = serde_json::from_value(entry.clone())
+        let entry: TensorEntry = oflow_core::config::from_json_value(entry.clone())
             .map_err(|e| shard_err(path, format!("tensor '{name}': {e}")))?;
         let dtype = match entry.dtype.as_str() {
             "F32" => LatentDtype::F32,

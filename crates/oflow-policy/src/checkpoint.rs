@@ -107,7 +107,8 @@ fn spec_of(metadata: &BTreeMap<String, String>) -> Result<PolicySpec, String> {
     let policy = value
         .get("policy")
         .ok_or_else(|| format!("{KEY_CONFIG} has no 'policy' table"))?;
-    serde_json::from_value(policy.clone()).map_err(|e| format!("{KEY_CONFIG}.policy: {e}"))
+    oflow_core::config::from_json_value(policy.clone())
+        .map_err(|e| format!("{KEY_CONFIG}.policy: {e}"))
 }
 
 /// The header of a policy file: its spec, normalization and all metadata (no weights).
@@ -127,7 +128,7 @@ pub fn header(path: &Path, bytes: &[u8]) -> Result<PolicyHeader, PolicyError> {
         .map_err(|m| file_err(path, m))?;
     let spec = spec_of(&metadata).map_err(|m| file_err(path, m))?;
     spec.validate().map_err(|e| file_err(path, e.to_string()))?;
-    let normalization: Normalization = serde_json::from_str(
+    let normalization: Normalization = oflow_core::config::parse_json(
         metadata
             .get(KEY_NORMALIZATION)
             .ok_or_else(|| file_err(path, format!("metadata lacks '{KEY_NORMALIZATION}'")))?,

@@ -83,8 +83,8 @@ impl ForesightObjects {
         };
         let config: serde_json::Value = serde_json::from_str(&metadata[checkpoint::KEY_CONFIG])
             .map_err(|e| bad(format!("oflow.config: {e}")))?;
-        let rollout: RolloutConfig = serde_json::from_value(config["rollout"].clone())
-            .map_err(|e| bad(format!("oflow.config has no usable 'rollout': {e}")))?;
+        let rollout: RolloutConfig = oflow_core::config::from_json_value(config["rollout"].clone())
+            .map_err(|e| bad(format!("oflow.config.rollout: {e}")))?;
         let norm: serde_json::Value = serde_json::from_str(
             metadata
                 .get("oflow.normalization")
@@ -92,7 +92,7 @@ impl ForesightObjects {
         )
         .map_err(|e| bad(format!("oflow.normalization: {e}")))?;
         let stats = |key: &str| -> Result<Vec<f32>, PolicyError> {
-            serde_json::from_value(norm[key].clone())
+            oflow_core::config::from_json_value(norm[key].clone())
                 .map_err(|e| bad(format!("oflow.normalization.{key}: {e}")))
         };
         Self::new(model, rollout, stats("mean")?, stats("std")?, factorizer)

@@ -329,10 +329,11 @@ pub(crate) fn read_checkpoint(
         path: state_path.clone(),
         message: format!("{e}: nothing to resume (start without --resume)"),
     })?;
-    let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Io {
-        path: state_path.clone(),
-        message: e.to_string(),
-    })?;
+    let state: TrainerState =
+        oflow_core::config::parse_json(&text).map_err(|message| TrainError::Io {
+            path: state_path.clone(),
+            message,
+        })?;
     let ckpt = dir.join(checkpoint_file);
     let opt = dir.join(OPTIMIZER_FILE);
     let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;

@@ -297,10 +297,10 @@ pub fn load_foresight(
             .ok_or_else(|| bad("no oflow.config".into()))?,
     )
     .map_err(|e| bad(format!("oflow.config: {e}")))?;
-    let encoder: EncoderSpec = serde_json::from_value(config["encoder"].clone())
-        .map_err(|e| bad(format!("oflow.config has no usable 'encoder': {e}")))?;
-    let rollout: RolloutConfig = serde_json::from_value(config["rollout"].clone())
-        .map_err(|e| bad(format!("oflow.config has no usable 'rollout': {e}")))?;
+    let encoder: EncoderSpec = oflow_core::config::from_json_value(config["encoder"].clone())
+        .map_err(|e| bad(format!("oflow.config.encoder: {e}")))?;
+    let rollout: RolloutConfig = oflow_core::config::from_json_value(config["rollout"].clone())
+        .map_err(|e| bad(format!("oflow.config.rollout: {e}")))?;
     let objects = ForesightObjects::load(path, factorizer, device)?;
     let model = objects.model().config().clone();
     if model.latent_dim != m.dim || model.grid != m.grid {

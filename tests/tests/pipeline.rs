@@ -497,3 +497,107 @@ fn without_wall_clock(bytes: &[u8]) -> Vec<Value> {
         })
         .collect()
 }
+
+/// Run `args` (plus `--resume` once the run folder holds a checkpoint) and SIGKILL it after
+/// each of `delays`, restarting until a start finishes. Returns how many starts were killed.
+/// Where a kill lands depends on the machine's speed; the assertions after it hold wherever
+/// it lands.
+fn run_with_kills(args: &[&str], run: &Path, delays_ms: &[u64]) -> usize {
+    let mut killed = 0;
+    for delay in delays_ms.iter().map(|d| Some(*d)).chain([None]) {
+        let mut full: Vec<&str> = args.to_vec();
+        if run.join("trainer_state.json").exists() {
+            full.push("--resume");
+        }
+        let mut child = Command::new(oflow_bin())
+            .args(&full)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("start oflow");
+        if let Some(delay) = delay {
+            std::thread::sleep(std::time::Duration::from_millis(delay));
+            if child.try_wait().unwrap().is_none() {
+                child.kill().unwrap(); // SIGKILL on Unix
+                child.wait().unwrap();
+                killed += 1;
+                continue;
+            }
+        }
+        let out = child.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "oflow {full:?} after {killed} kills: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return killed;
+    }
+    unreachable!("the last start runs to the end")
+}
+
+#[test]
+fn trainers_killed_at_any_point_resume_to_the_uninterrupted_bytes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    // The tiny configs with a checkpoint every few steps, so kills land between, before and
+    // during checkpoint writes.
+    let stage1 = dir.join("stage1.toml");
+    let text = std::fs::read_to_string(config("tiny.toml")).unwrap();
+    assert!(text.contains("checkpoint_every = 40"));
+    std::fs::write(
+        &stage1,
+        text.replace("checkpoint_every = 40", "checkpoint_every = 3"),
+    )
+    .unwrap();
+    let stage2 = dir.join("stage2.toml");
+    let text = std::fs::read_to_string(config("tiny-policy.toml")).unwrap();
+    assert!(text.contains("checkpoint_every = 10"));
+    std::fs::write(
+        &stage2,
+        text.replace("checkpoint_every = 10", "checkpoint_every = 2"),
+    )
+    .unwrap();
+    let foresight_run = dir.join("foresight");
+    let policy_run = dir.join("policy");
+    let foresight = foresight_run.join("foresight.safetensors");
+    let stage1_args = [
+        "train-foresight",
+        "--config",
+        s(&stage1),
+        "--run-dir",
+        s(&foresight_run),
+    ];
+    let stage2_args = [
+        "train-policy",
+        "--config",
+        s(&stage2),
+        "--variant",
+        "oflow",
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&policy_run),
+    ];
+    // Uninterrupted, then moved aside; then the same commands at the same paths, killed.
+    ok(&stage1_args);
+    ok(&stage2_args);
+    let first = dir.join("first");
+    std::fs::create_dir(&first).unwrap();
+    std::fs::rename(&foresight_run, first.join("foresight")).unwrap();
+    std::fs::rename(&policy_run, first.join("policy")).unwrap();
+    // --resume without a checkpoint keeps its clear error and leaves nothing behind.
+    let err = failure(&[&stage1_args[..], &["--resume"]].concat());
+    assert!(err.contains("nothing to resume"), "{err}");
+    let delays: Vec<u64> = (0..12).map(|i| 60 + 90 * i).collect();
+    assert!(!foresight_run.join("trainer_state.json").exists());
+    let kills = (
+        run_with_kills(&stage1_args, &foresight_run, &delays),
+        run_with_kills(&stage2_args, &policy_run, &delays),
+    );
+    eprintln!(
+        "killed stage I {} times, stage II {} times",
+        kills.0, kills.1
+    );
+    same_tree(&foresight_run, &first.join("foresight"));
+    same_tree(&policy_run, &first.join("policy"));
+}

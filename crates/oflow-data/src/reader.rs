@@ -218,8 +218,43 @@ fn parquet_err(
     }
 }
 
+/// Run `read` (a parquet read of `path`), turning a panic inside the parquet and arrow crates
+/// (they have known ones on corrupt files) into an error that names the file, so that no
+/// panic escapes this crate's API.
+fn guard<T>(
+    path: &Path,
+    episode: Option<usize>,
+    read: impl FnOnce() -> Result<T, DataError>,
+) -> Result<T, DataError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(read)).unwrap_or_else(|payload| {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        Err(DataError::Parquet {
+            at: at(path, episode, None),
+            message: format!(
+                "the parquet reader panicked ({message}): the file is corrupt in a way the \
+                 parquet crate does not check (worth reporting upstream with the file)"
+            ),
+        })
+    })
+}
+
 /// Read `columns` of `path` (all rows, or `rows = (skip, take)`), selected by root index.
 fn read_columns(
+    path: &Path,
+    episode: Option<usize>,
+    columns: &[&str],
+    rows: Option<(usize, usize)>,
+) -> Result<Vec<(String, Vec<ArrayRef>)>, DataError> {
+    guard(path, episode, || {
+        read_columns_unguarded(path, episode, columns, rows)
+    })
+}
+
+fn read_columns_unguarded(
     path: &Path,
     episode: Option<usize>,
     columns: &[&str],
@@ -520,7 +555,7 @@ impl LeRobotDataset {
             });
         }
         // The task string is the pandas index: named `task` (lerobot ≥ 0.5) or unnamed.
-        let task_column = {
+        let task_column = guard(&tasks_path, None, || {
             let file = File::open(&tasks_path).map_err(DataError::io(&tasks_path))?;
             let builder = ParquetRecordBatchReaderBuilder::try_new(file)
                 .map_err(parquet_err(&tasks_path, None))?;
@@ -530,8 +565,8 @@ impl LeRobotDataset {
                 .find(|c| schema.index_of(c).is_ok())
                 .ok_or_else(|| DataError::MissingColumn {
                     at: at(&tasks_path, None, Some("task")),
-                })?
-        };
+                })
+        })?;
         let columns = read_columns(&tasks_path, None, &["task_index", task_column], None)?;
         let indices = int_values(&columns[0].1, &at(&tasks_path, None, Some("task_index")))?;
         let mut names = Vec::new();
@@ -850,4 +885,27 @@ fn collect_parquet(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_inside_a_parquet_read_becomes_an_error_naming_the_file() {
+        let path = Path::new("data/chunk-000/episode_000004.parquet");
+        let err = guard::<()>(path, Some(4), || panic!("index {} out of bounds", 3)).unwrap_err();
+        let text = err.to_string();
+        assert!(
+            matches!(err, DataError::Parquet { .. })
+                && text.contains("episode_000004.parquet")
+                && text.contains("episode 4")
+                && text.contains("panicked (index 3 out of bounds)"),
+            "{text}"
+        );
+        // A static message, and reads that return normally, pass through.
+        let err = guard::<()>(path, None, || panic!("static")).unwrap_err();
+        assert!(err.to_string().contains("(static)"), "{err}");
+        assert_eq!(guard(path, None, || Ok(7)).unwrap(), 7);
+    }
 }

@@ -439,6 +439,21 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
             "{}",
             v.name()
         );
+        // Inference builds the same tokens (a width mismatch would be refused by the head).
+        let file = tmp.path().join(v.name()).join(POLICY_FILE);
+        let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
+        let image = frame(3, 0);
+        let input = PolicyInput {
+            image: RgbRef {
+                width: SIDE as u32,
+                height: SIDE as u32,
+                data: &image,
+            },
+            state: &[3.0, 1.0],
+            instruction: "push",
+        };
+        let out = policy.infer(&[input], 0).unwrap();
+        assert_eq!(out.actions.len(), 1, "{}", v.name());
     }
     // A head that read other state indices, or tokens of another VL stand-in, is refused.
     let mut other_state = config(Variant::Oflow, 3);

@@ -4,6 +4,7 @@
 mod base;
 mod bench;
 mod demo;
+mod fuzz;
 mod metaworld;
 mod serve;
 mod test;
@@ -31,6 +32,7 @@ fn run() -> Result<()> {
         "test" => test::run(rest),
         "openpi-check" => test::openpi_check(rest),
         "bench" => bench::run(rest),
+        "fuzz" => fuzz::run(rest),
         "demo" => demo::run(rest),
         "smoke" => demo::smoke(rest),
         "metaworld" => metaworld::run(rest),
@@ -45,6 +47,7 @@ fn run() -> Result<()> {
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
                  openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
                  bench <sim|data|encoder|foresight|factorization|policy|server|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand)\n  \
+                 fuzz [--minutes N]     the fuzz harnesses' long run (default 10 minutes; `test` runs a short pass)\n  \
                  demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-base] [--retrain-encoder]  the main job: data, stage I, every variant fine-tuned from the shipped plain base, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-base: the base trained afresh; --retrain-encoder: stage 0 afresh instead of the shipped encoder, and with it the base)\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
                  metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
@@ -57,7 +60,7 @@ fn run() -> Result<()> {
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, openpi-check, bench, demo, smoke, metaworld, train-base, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, openpi-check, bench, fuzz, demo, smoke, metaworld, train-base, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }

@@ -87,11 +87,23 @@ pub(crate) fn format_template(template: &str, values: &[(&str, usize)]) -> Resul
             .find(|(n, _)| *n == name)
             .map(|(_, v)| *v)
             .ok_or_else(|| format!("unknown placeholder '{name}' in path template '{template}'"))?;
-        let width: usize = spec
-            .trim_end_matches('d')
-            .trim_start_matches('0')
-            .parse()
-            .unwrap_or(0);
+        // Python's `{name:06d}`: an optional zero flag and width, then `d`.
+        let digits = spec.strip_suffix('d').unwrap_or(spec);
+        let width: usize = if digits.is_empty() {
+            0
+        } else {
+            digits.parse().map_err(|_| {
+                format!(
+                    "format spec '{spec}' of '{name}' in path template '{template}': expected a width such as 03d"
+                )
+            })?
+        };
+        // A usize has at most 20 digits; a wider field is a corrupt template, not a path.
+        if width > 20 {
+            return Err(format!(
+                "format spec '{spec}' of '{name}' in path template '{template}': width {width}, expected at most 20"
+            ));
+        }
         out.push_str(&format!("{value:0width$}"));
         rest = &rest[end + 1..];
     }
@@ -111,5 +123,14 @@ mod tests {
             "data/chunk-001/episode_001042.parquet"
         );
         assert!(format_template("{nope}", &[]).unwrap_err().contains("nope"));
+        assert_eq!(format_template("e{i}", &[("i", 7)]).unwrap(), "e7");
+        // Found by the fuzz harness: a width past what `format!` takes panicked.
+        let err = format_template("{i:4294967297}", &[("i", 1)]).unwrap_err();
+        assert!(
+            err.contains("width 4294967297, expected at most 20"),
+            "{err}"
+        );
+        let err = format_template("{i:x6d}", &[("i", 1)]).unwrap_err();
+        assert!(err.contains("format spec 'x6d'"), "{err}");
     }
 }

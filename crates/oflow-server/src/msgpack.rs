@@ -255,12 +255,14 @@ fn read_ndarray(key: &str, map: &[(Value, Value)]) -> Result<NdArray, ProtocolEr
         .iter()
         .try_fold(1usize, |acc, &d| acc.checked_mul(d))
         .ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
-    if elements.checked_mul(dtype.size()) != Some(data.len()) {
+    let needed = elements.checked_mul(dtype.size());
+    if needed != Some(data.len()) {
+        // Found by fuzzing: the product itself can overflow (it panicked in debug builds).
+        let needed = needed.map_or_else(|| "more than 2^64".to_string(), |n| n.to_string());
         return Err(bad(format!(
-            "'data' has {} bytes, shape {shape:?} of {} needs {}",
+            "'data' has {} bytes, shape {shape:?} of {} needs {needed}",
             data.len(),
             dtype.name(),
-            elements * dtype.size()
         )));
     }
     Ok(NdArray { dtype, shape, data })

@@ -257,26 +257,13 @@ fn bad_input_gets_one_line_errors() {
         ),
     ] {
         let root = dir.path().join(format!("bad-{file}"));
-        copy_tree(&good, &root);
+        oflow_tests::copy_tree(&good, &root);
         let path = root.join("meta").join(file);
         let text = std::fs::read_to_string(&path).unwrap();
         assert!(text.contains(from), "{file} has no {from}");
         std::fs::write(&path, text.replacen(from, to, 1)).unwrap();
         let err = err_line(&["dataset", "inspect", root.to_str().unwrap()]);
         assert!(needles.iter().all(|n| err.contains(n)), "{file}: {err}");
-    }
-}
-
-fn copy_tree(from: &std::path::Path, to: &std::path::Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let path = entry.unwrap().path();
-        let target = to.join(path.file_name().unwrap());
-        if path.is_dir() {
-            copy_tree(&path, &target);
-        } else {
-            std::fs::copy(&path, &target).unwrap();
-        }
     }
 }
 

@@ -280,7 +280,7 @@ fn lerobot_metadata_and_parquet() {
     let good = fixtures().join("lerobot/v2.1");
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
-    copy_tree(&good, &root);
+    oflow_tests::copy_tree(&good, &root);
     let files = [
         "meta/info.json",
         "meta/episodes.jsonl",
@@ -363,17 +363,4 @@ fn toml_configs() {
         let _ = parse_toml::<oflow_trainer::stage2::PolicyTrainConfig>(text, origin);
         let _ = parse_toml::<oflow_trainer::stage0::EncoderTrainConfig>(text, origin);
     });
-}
-
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let path = entry.unwrap().path();
-        let target = to.join(path.file_name().unwrap());
-        if path.is_dir() {
-            copy_tree(&path, &target);
-        } else {
-            std::fs::copy(&path, &target).unwrap();
-        }
-    }
 }

@@ -541,22 +541,19 @@ fn trainers_killed_at_any_point_resume_to_the_uninterrupted_bytes() {
     let dir = tmp.path();
     // The tiny configs with a checkpoint every few steps, so kills land between, before and
     // during checkpoint writes.
-    let stage1 = dir.join("stage1.toml");
-    let text = std::fs::read_to_string(config("tiny.toml")).unwrap();
-    assert!(text.contains("checkpoint_every = 40"));
-    std::fs::write(
-        &stage1,
-        text.replace("checkpoint_every = 40", "checkpoint_every = 3"),
-    )
-    .unwrap();
-    let stage2 = dir.join("stage2.toml");
-    let text = std::fs::read_to_string(config("tiny-policy.toml")).unwrap();
-    assert!(text.contains("checkpoint_every = 10"));
-    std::fs::write(
-        &stage2,
-        text.replace("checkpoint_every = 10", "checkpoint_every = 2"),
-    )
-    .unwrap();
+    let edited = |name: &str, from: &str, to: &str| {
+        let text = std::fs::read_to_string(config(name)).unwrap();
+        assert!(text.contains(from), "{name} has no {from}");
+        let path = dir.join(name);
+        std::fs::write(&path, text.replace(from, to)).unwrap();
+        path
+    };
+    let stage1 = edited("tiny.toml", "checkpoint_every = 40", "checkpoint_every = 3");
+    let stage2 = edited(
+        "tiny-policy.toml",
+        "checkpoint_every = 10",
+        "checkpoint_every = 2",
+    );
     let foresight_run = dir.join("foresight");
     let policy_run = dir.join("policy");
     let foresight = foresight_run.join("foresight.safetensors");

@@ -28,8 +28,6 @@ pub struct Conditioner {
     variant: Variant,
     grid: [usize; 2],
     patch_pool: usize,
-    /// Width of the place code on every object token (0: none).
-    object_place_dim: usize,
     vl: StandIn,
     objects: Option<ForesightObjects>,
     /// The privileged diagnostic masks the image tokens out.
@@ -55,7 +53,6 @@ impl Conditioner {
             variant: spec.variant,
             grid: spec.grid,
             patch_pool: spec.patch_pool,
-            object_place_dim: spec.object_place_dim,
             vl: StandIn::new(spec.vl.clone(), device),
             objects: objects
                 .map(|o| o.with_place_code(spec.object_place_dim))
@@ -131,7 +128,7 @@ impl Conditioner {
                 let frames = objects.rollout_raw(latents, rng)?;
                 timings.foresight_ms = elapsed_ms4(start, &frames);
                 let start = Instant::now();
-                let t = pooled_patches(frames, self.grid, self.patch_pool, self.object_place_dim)?;
+                let t = pooled_patches(frames, self.grid, self.patch_pool, objects.place_dim())?;
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }

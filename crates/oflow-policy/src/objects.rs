@@ -171,7 +171,7 @@ impl ForesightObjects {
         let l = frames.dims()[1];
         let out = self.factorizer.forward(frames)?;
         let k = out.token_levels.len();
-        let mut prototypes = out.prototypes.clone();
+        let mut prototypes = out.prototypes;
         if self.place_dim > 0 {
             let grid = self.model.config().grid;
             // Places in token order: frame by frame, level by level, cluster by cluster.
@@ -186,17 +186,20 @@ impl ForesightObjects {
                     .try_to_vec::<i64>()
                     .map_err(|e| PolicyError::Shape(format!("cluster assignments: {e:?}")))?;
                 for (frame, labels) in assignments.chunks_exact(l).enumerate() {
-                    let mut sums = vec![[0.0f64; 3]; level.k];
+                    let mut sums = vec![[0.0f64; 2]; level.k];
                     for (patch, &label) in labels.iter().enumerate() {
                         let [row, col] = patch_place(patch, grid);
                         let s = &mut sums[label as usize];
                         s[0] += row;
                         s[1] += col;
-                        s[2] += 1.0;
                     }
-                    for (cluster, [rows, cols, n]) in sums.into_iter().enumerate() {
-                        if n > 0.0 {
-                            places[frame * k + offset + cluster] = [rows / n, cols / n];
+                    // An empty cluster keeps the image centre.
+                    for (cluster, ([rows, cols], &n)) in
+                        sums.into_iter().zip(&level.sizes[frame]).enumerate()
+                    {
+                        if n > 0 {
+                            places[frame * k + offset + cluster] =
+                                [rows / n as f64, cols / n as f64];
                         }
                     }
                 }

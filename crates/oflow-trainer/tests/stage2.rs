@@ -36,6 +36,20 @@ fn encoder_spec() -> EncoderSpec {
     })
 }
 
+/// One observation of `image` (a [`frame`]) with the state `[3, 1]` and the instruction
+/// "push".
+fn push_input(image: &[u8]) -> PolicyInput<'_> {
+    PolicyInput {
+        image: RgbRef {
+            width: SIDE as u32,
+            height: SIDE as u32,
+            data: image,
+        },
+        state: &[3.0, 1.0],
+        instruction: "push",
+    }
+}
+
 fn frame(f: usize, e: usize) -> Vec<u8> {
     let mut rgb = vec![20u8; SIDE * SIDE * 3];
     let x0 = (f + 3 * e) % 20;
@@ -443,16 +457,7 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         let file = tmp.path().join(v.name()).join(POLICY_FILE);
         let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
         let image = frame(3, 0);
-        let input = PolicyInput {
-            image: RgbRef {
-                width: SIDE as u32,
-                height: SIDE as u32,
-                data: &image,
-            },
-            state: &[3.0, 1.0],
-            instruction: "push",
-        };
-        let out = policy.infer(&[input], 0).unwrap();
+        let out = policy.infer(&[push_input(&image)], 0).unwrap();
         assert_eq!(out.actions.len(), 1, "{}", v.name());
     }
     // A head that read other state indices, or tokens of another VL stand-in, is refused.
@@ -531,15 +536,7 @@ fn policies_refuse_mismatches_bad_observations_and_non_finite_actions() {
         (4, 2, 2)
     );
     let image = frame(3, 0);
-    let good = PolicyInput {
-        image: RgbRef {
-            width: SIDE as u32,
-            height: SIDE as u32,
-            data: &image,
-        },
-        state: &[3.0, 1.0],
-        instruction: "push",
-    };
+    let good = push_input(&image);
     let out = policy.infer(&[good, good], 7).unwrap();
     assert_eq!(out.actions.len(), 2);
     assert_eq!(out.actions[0].len(), 4 * 2);

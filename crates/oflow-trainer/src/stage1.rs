@@ -266,25 +266,36 @@ pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ 
     }
 }
 
-/// Write the optimizer state and the state file that ties it to the checkpoint already
-/// serialized in `checkpoint` (written first). The state file is written last: a crash between
-/// the writes leaves hashes that do not match, and resume refuses instead of pairing weights
-/// with another step's optimizer state.
+/// Commit a checkpoint: the weights in `checkpoint`, the optimizer state and (stage I with an
+/// EMA) the raw weights. Each is first written as `NAME.pending`; the state file, written
+/// next, is the commit point; then the pending files are renamed into place. A crash before
+/// the state file leaves the previous checkpoint whole (its pending files are dropped on
+/// resume); a crash after it leaves pending files that match the new state, and resume
+/// finishes the renames ([`read_checkpoint`]). So a kill at any point resumes.
 pub(crate) fn commit_checkpoint(
     dir: &Path,
     step: u64,
     checkpoint: (&str, &[u8]),
     optim: &ModuleOptimizer,
-    train_weights_sha256: Option<String>,
+    train_weights: Option<&[u8]>,
 ) -> Result<(), TrainError> {
     let state = optimizer_bytes(optim)?;
-    write_atomic(&dir.join(checkpoint.0), checkpoint.1)?;
-    write_atomic(&dir.join(OPTIMIZER_FILE), &state)?;
+    let files: Vec<(&str, &[u8])> = [
+        Some(checkpoint),
+        Some((OPTIMIZER_FILE, &state[..])),
+        train_weights.map(|w| (TRAIN_WEIGHTS_FILE, w)),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    for (name, bytes) in &files {
+        write_atomic(&pending(dir, name), bytes)?;
+    }
     let record = TrainerState {
         step,
         checkpoint_sha256: sha256_bytes(checkpoint.1),
         optimizer_sha256: sha256_bytes(&state),
-        train_weights_sha256,
+        train_weights_sha256: train_weights.map(sha256_bytes),
     };
     write_atomic(
         &dir.join(STATE_FILE),
@@ -292,6 +303,41 @@ pub(crate) fn commit_checkpoint(
             .expect("state serializes")
             .as_bytes(),
     )?;
+    for (name, _) in &files {
+        let from = pending(dir, name);
+        std::fs::rename(&from, dir.join(name)).map_err(io(&from))?;
+    }
+    Ok(())
+}
+
+fn pending(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.pending"))
+}
+
+/// Finish or drop an interrupted commit: a pending file whose hash is the one `state`
+/// records for it replaces its final file; any other pending file is a save that never
+/// reached its commit point and is removed.
+fn settle_pending(
+    dir: &Path,
+    state: &TrainerState,
+    checkpoint_file: &str,
+) -> Result<(), TrainError> {
+    let files = [
+        (checkpoint_file, Some(&state.checkpoint_sha256)),
+        (OPTIMIZER_FILE, Some(&state.optimizer_sha256)),
+        (TRAIN_WEIGHTS_FILE, state.train_weights_sha256.as_ref()),
+    ];
+    for (name, expected) in files {
+        let from = pending(dir, name);
+        let Ok(bytes) = std::fs::read(&from) else {
+            continue;
+        };
+        if expected == Some(&sha256_bytes(&bytes)) {
+            std::fs::rename(&from, dir.join(name)).map_err(io(&from))?;
+        } else {
+            std::fs::remove_file(&from).map_err(io(&from))?;
+        }
+    }
     Ok(())
 }
 
@@ -334,6 +380,7 @@ pub(crate) fn read_checkpoint(
             path: state_path.clone(),
             message,
         })?;
+    settle_pending(dir, &state, checkpoint_file)?;
     let ckpt = dir.join(checkpoint_file);
     let opt = dir.join(OPTIMIZER_FILE);
     let weights = std::fs::read(&ckpt).map_err(io(&ckpt))?;
@@ -377,15 +424,12 @@ impl Run<'_> {
             }
             None => (checkpoint::to_bytes(model, &metadata)?, None),
         };
-        if let Some(raw) = &train_weights {
-            write_atomic(&self.dir.join(TRAIN_WEIGHTS_FILE), raw)?;
-        }
         commit_checkpoint(
             self.dir,
             step,
             (CHECKPOINT_FILE, &weights),
             optim,
-            train_weights.as_deref().map(sha256_bytes),
+            train_weights.as_deref(),
         )
     }
 
@@ -685,4 +729,45 @@ pub fn train_foresight(
         final_loss: last_loss,
         checkpoint: dir.join(CHECKPOINT_FILE),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A kill after the state file but before the renames resumes from the new checkpoint; a
+    /// kill before the state file drops the pending files and keeps the previous one.
+    #[test]
+    fn interrupted_commits_settle_to_the_state_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let write = |name: &str, bytes: &[u8]| std::fs::write(d.join(name), bytes).unwrap();
+        write("ckpt", b"old weights");
+        write(OPTIMIZER_FILE, b"old optimizer");
+        write("ckpt.pending", b"new weights");
+        write("optimizer.bin.pending", b"new optimizer");
+        write("foresight_train.safetensors.pending", b"stale");
+        let committed = TrainerState {
+            step: 6,
+            checkpoint_sha256: sha256_bytes(b"new weights"),
+            optimizer_sha256: sha256_bytes(b"new optimizer"),
+            train_weights_sha256: None,
+        };
+        settle_pending(d, &committed, "ckpt").unwrap();
+        assert_eq!(std::fs::read(d.join("ckpt")).unwrap(), b"new weights");
+        assert_eq!(
+            std::fs::read(d.join(OPTIMIZER_FILE)).unwrap(),
+            b"new optimizer"
+        );
+        let left: Vec<_> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 2, "pending files left: {left:?}");
+        // Pending files of a save that never wrote its state file are dropped.
+        write("ckpt.pending", b"newer weights");
+        settle_pending(d, &committed, "ckpt").unwrap();
+        assert_eq!(std::fs::read(d.join("ckpt")).unwrap(), b"new weights");
+        assert!(!d.join("ckpt.pending").exists());
+    }
 }

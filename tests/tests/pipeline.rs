@@ -587,6 +587,13 @@ fn trainers_killed_at_any_point_resume_to_the_uninterrupted_bytes() {
     assert!(err.contains("nothing to resume"), "{err}");
     let delays: Vec<u64> = (0..12).map(|i| 60 + 90 * i).collect();
     assert!(!foresight_run.join("trainer_state.json").exists());
+    // What a kill mid-write leaves, planted so that the sweep is tested wherever kills land:
+    // a temporary file and a staging folder of another process.
+    for run in [&foresight_run, &policy_run] {
+        std::fs::create_dir_all(run.join(".latents.staging-1-2")).unwrap();
+        std::fs::write(run.join(".latents.staging-1-2/x"), b"partial").unwrap();
+        std::fs::write(run.join(".config.toml.tmp-1-3"), b"partial").unwrap();
+    }
     let kills = (
         run_with_kills(&stage1_args, &foresight_run, &delays),
         run_with_kills(&stage2_args, &policy_run, &delays),

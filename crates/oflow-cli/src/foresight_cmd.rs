@@ -336,7 +336,8 @@ fn prepare_cache(
 }
 
 /// The run folder of a training command: `--run-dir`, or `runs/<config name>`; refused when it
-/// already holds a run and `--resume` was not given; created otherwise.
+/// already holds a run and `--resume` was not given; created otherwise, and swept of what an
+/// interrupted start left in it.
 pub(crate) fn prepare_run_dir(
     config: &Path,
     run_dir: Option<&Path>,
@@ -356,6 +357,19 @@ pub(crate) fn prepare_run_dir(
         );
     }
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    // A start that was killed (SIGKILL, power loss) leaves its temporary files and staging
+    // folders; this command owns the folder now, so they go before anything new is written.
+    for swept in oflow_core::artifact::sweep_abandoned(&run_dir)? {
+        match swept {
+            oflow_core::artifact::Swept::Removed(path) => {
+                eprintln!("removed {} (left by an interrupted start)", path.display())
+            }
+            oflow_core::artifact::Swept::Restored(path) => eprintln!(
+                "restored {} (an interrupted start had moved it aside)",
+                path.display()
+            ),
+        }
+    }
     Ok(run_dir)
 }
 

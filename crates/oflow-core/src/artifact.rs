@@ -169,6 +169,81 @@ impl Drop for StagedDir {
     }
 }
 
+/// What [`sweep_abandoned`] did with one leftover of a killed writer.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Swept {
+    /// An unfinished temporary file or staging folder, deleted.
+    Removed(PathBuf),
+    /// A displaced previous artifact whose replacement never arrived, put back.
+    Restored(PathBuf),
+}
+
+/// Clean up what killed writers left in `dir` (not its subfolders): the temporary files of
+/// [`write_atomic`], the staging folders of [`StagedDir`], and targets [`StagedDir::commit`]
+/// had moved aside. A process killed with SIGKILL runs no destructor, so these stay behind;
+/// an owner that resumes work in `dir` (a trainer on `--resume`) calls this first. Leftovers
+/// of the calling process itself are not touched, and names that merely start with a dot are
+/// ignored: only the exact `.NAME.TAG-PID-NANOS` pattern this module writes is swept.
+pub fn sweep_abandoned(dir: &Path) -> Result<Vec<Swept>, ArtifactError> {
+    let mut swept = Vec::new();
+    let entries = fs::read_dir(dir).map_err(io_err("list", dir))?;
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().into_string().ok())
+        .collect();
+    names.sort();
+    for name in names {
+        let Some((target, tag, pid)) = parse_temp_sibling(&name) else {
+            continue;
+        };
+        if pid == std::process::id() {
+            continue;
+        }
+        let path = dir.join(&name);
+        match tag {
+            "tmp" | "staging" => {
+                remove_any(&path)?;
+                swept.push(Swept::Removed(path));
+            }
+            "old" => {
+                let original = dir.join(target);
+                if original.exists() {
+                    // The replacement is in place; only its deletion was interrupted.
+                    remove_any(&path)?;
+                    swept.push(Swept::Removed(path));
+                } else {
+                    fs::rename(&path, &original).map_err(io_err("restore", &original))?;
+                    swept.push(Swept::Restored(original));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(swept)
+}
+
+/// Split `.NAME.TAG-PID-NANOS` into (NAME, TAG, PID).
+fn parse_temp_sibling(name: &str) -> Option<(&str, &str, u32)> {
+    let rest = name.strip_prefix('.')?;
+    let (rest, nanos) = rest.rsplit_once('-')?;
+    let (rest, pid) = rest.rsplit_once('-')?;
+    let (target, tag) = rest.rsplit_once('.')?;
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    if target.is_empty() || !digits(nanos) || !digits(pid) {
+        return None;
+    }
+    matches!(tag, "tmp" | "staging" | "old").then_some((target, tag, pid.parse().ok()?))
+}
+
+fn remove_any(path: &Path) -> Result<(), ArtifactError> {
+    let result = if path.is_dir() {
+        fs::remove_dir_all(path)
+    } else {
+        fs::remove_file(path)
+    };
+    result.map_err(io_err("remove", path))
+}
+
 /// SHA-256 of a file's contents, as lowercase hex.
 pub fn sha256_file(path: &Path) -> Result<String, ArtifactError> {
     let mut file = File::open(path).map_err(io_err("open", path))?;
@@ -242,6 +317,52 @@ mod tests {
         staged.commit().unwrap();
         assert!(!target.join("x").exists() && target.join("y").exists());
         assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn sweep_removes_and_restores_what_killed_writers_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        fs::write(d.join("kept.bin"), b"k").unwrap();
+        fs::write(d.join(".hidden"), b"h").unwrap();
+        fs::write(d.join(".a.bin.tmp-notapid-1"), b"x").unwrap();
+        // A half-written temporary file, a staging folder, a displaced artifact whose
+        // replacement landed and one whose replacement never did.
+        fs::write(d.join(".a.bin.pending.tmp-1-22"), b"partial").unwrap();
+        fs::create_dir(d.join(".latents.staging-1-33")).unwrap();
+        fs::write(d.join(".latents.staging-1-33/x"), b"1").unwrap();
+        fs::write(d.join("kept.bin"), b"new").unwrap();
+        fs::write(d.join(".kept.bin.old-1-44"), b"old").unwrap();
+        fs::create_dir(d.join(".run.old-1-55")).unwrap();
+        fs::write(d.join(".run.old-1-55/y"), b"2").unwrap();
+        // This process's own temporary file may be in use.
+        let own = format!(".b.bin.tmp-{}-66", std::process::id());
+        fs::write(d.join(&own), b"mine").unwrap();
+
+        let swept = sweep_abandoned(d).unwrap();
+        assert_eq!(
+            swept,
+            vec![
+                Swept::Removed(d.join(".a.bin.pending.tmp-1-22")),
+                Swept::Removed(d.join(".kept.bin.old-1-44")),
+                Swept::Removed(d.join(".latents.staging-1-33")),
+                Swept::Restored(d.join("run")),
+            ]
+        );
+        let mut left: Vec<String> = fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        let mut expected = vec![".a.bin.tmp-notapid-1", ".hidden", &own, "kept.bin", "run"];
+        expected.sort();
+        assert_eq!(left, expected);
+        assert_eq!(fs::read(d.join("kept.bin")).unwrap(), b"new");
+        assert_eq!(fs::read(d.join("run/y")).unwrap(), b"2");
+        assert!(
+            sweep_abandoned(d).unwrap().is_empty(),
+            "a second sweep finds nothing"
+        );
     }
 
     #[test]

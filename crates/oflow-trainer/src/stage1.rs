@@ -380,6 +380,8 @@ pub(crate) fn read_checkpoint(
             path: state_path.clone(),
             message,
         })?;
+    // A kill mid-write leaves temporary files and staging folders; resuming owns the folder.
+    oflow_core::artifact::sweep_abandoned(dir)?;
     settle_pending(dir, &state, checkpoint_file)?;
     let ckpt = dir.join(checkpoint_file);
     let opt = dir.join(OPTIMIZER_FILE);

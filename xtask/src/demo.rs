@@ -58,6 +58,11 @@ const TIMING_STEPS: u64 = 100;
 const ROBUSTNESS_EPISODES: usize = 20;
 /// The phase `--robustness` adds (not counted against the 30-minute budget).
 const ROBUSTNESS_PHASE: &str = "evaluate under perturbations";
+/// The sampler's initial-noise scale in every closed-loop evaluation: 0, the deterministic
+/// sampler (the flow from the noise distribution's mean). Chosen on the validation seeds:
+/// the shipped base solves 63.2 % there with it against 56.0 % with GR00T's unit noise
+/// (33 / 15 episodes, exact McNemar p = 0.013), and 0.5 gives 57.2 % (docs/BENCHMARKS.md).
+const EVAL_NOISE_SCALE: &str = "0";
 /// First seed of the test range: the reported numbers (demonstrations use seeds from 0).
 const TEST_SEED: &str = "30000";
 /// First seed of the validation range: where choices are made (`--validation`).
@@ -458,6 +463,7 @@ pub fn run(args: &[String]) -> Result<()> {
         for v in VARIANTS {
             let mut cmd = Command::new(&oflow);
             cmd.args(["eval", "--task", "all", "--json", "--episodes", &episodes])
+                .args(["--noise-scale", EVAL_NOISE_SCALE])
                 .args(["--seed", eval_seed, "--gifs", "1", "--gif-dir"])
                 .arg(dir.join(o.tagged("gifs")).join(v))
                 .arg("--policy")
@@ -494,6 +500,7 @@ pub fn run(args: &[String]) -> Result<()> {
                 for v in VARIANTS {
                     let mut cmd = Command::new(&oflow);
                     cmd.args(["eval", "--task", "all", "--json", "--episodes", &n])
+                        .args(["--noise-scale", EVAL_NOISE_SCALE])
                         .args(["--seed", eval_seed, "--perturbation", p, "--policy"])
                         .arg(dir.join("variants").join(v).join("policy.safetensors"));
                     jobs.push((
@@ -974,6 +981,7 @@ fn report(
         },
         "finetune_steps": FINETUNE_STEPS,
         "finetune_lr": FINETUNE_LR,
+        "eval_noise_scale": EVAL_NOISE_SCALE.parse::<f64>().unwrap_or(f64::NAN),
         "precompute": {
             "ms_per_step_with": on_ms, "ms_per_step_without": off_ms,
             "precompute_s": pre_s, "speedup_over_finetune": speedup,
@@ -1055,7 +1063,9 @@ fn report(
          stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
          {base_steps} steps on {BASE_EPISODES_PER_TASK} demonstrations per task \
          (`configs/base-policy.toml`). The fine-tuned `plain` is the control for the extra \
-         training.\n\n",
+         training. Closed loop runs the deterministic sampler (`--noise-scale \
+         {EVAL_NOISE_SCALE}`), chosen on the validation seeds, and executes 8 actions of \
+         each 16-step chunk.\n\n",
         base_origin = if o.retrain_base {
             "trained in this run (`--retrain-base`)".to_string()
         } else {

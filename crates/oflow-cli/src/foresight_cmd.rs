@@ -211,6 +211,11 @@ pub struct EvalArgs {
     /// paper ablates T in {1, 4, 8, 16}; T = 1 returns the model's estimate of the mean frame.
     #[arg(long)]
     steps: Option<usize>,
+    /// Frames the rollout is conditioned on: the start frame and `history − 1` earlier ones
+    /// at the checkpoint's stride (a policy's `foresight_history`). Starts leave room for
+    /// them, so runs with history 1 and 2 score the same starts.
+    #[arg(long, default_value_t = 1)]
+    history: usize,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -692,6 +697,9 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         rollout.steps = steps;
     }
+    if args.history == 0 {
+        bail!("--history 0: the rollout needs at least the start frame");
+    }
     let horizon = rollout.frames;
     let l = model.config().tokens_per_frame();
     let c = model.config().latent_dim;
@@ -709,8 +717,10 @@ fn eval(args: EvalArgs) -> Result<()> {
     for position in 0..episodes {
         let episode = dataset.read_episode(position)?;
         let z = episode_latents(&episode, &camera, &encoder, &device, &mean, &std)?;
-        // Starts leave one stride of history (for linear extrapolation) and M strides of future.
-        let starts: Vec<usize> = (stride..z.len().saturating_sub(horizon * stride))
+        // Starts leave one stride of history (for linear extrapolation, and the model's
+        // history) and M strides of future.
+        let first = stride * (args.history - 1).max(1);
+        let starts: Vec<usize> = (first..z.len().saturating_sub(horizon * stride))
             .step_by(stride)
             .collect();
         bar.inc(1);
@@ -718,9 +728,17 @@ fn eval(args: EvalArgs) -> Result<()> {
             continue;
         }
         starts_total += starts.len();
-        let history: Vec<f32> = starts.iter().flat_map(|s| z[*s].iter().copied()).collect();
+        let (h, frames) = (args.history, &z);
+        let history: Vec<f32> = starts
+            .iter()
+            .flat_map(|s| {
+                (0..h)
+                    .rev()
+                    .flat_map(move |k| frames[s - k * stride].iter().copied())
+            })
+            .collect();
         let history =
-            Tensor::<4>::from_data(TensorData::new(history, [starts.len(), 1, l, c]), &device);
+            Tensor::<4>::from_data(TensorData::new(history, [starts.len(), h, l, c]), &device);
         let mut rng = rng_for(args.seed, position as u64, Stream::Sampling);
         let predicted: Vec<f32> = model
             .rollout(history, &rollout, &mut rng)?
@@ -757,6 +775,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         "episodes": episodes,
         "starts": starts_total,
         "stride": stride,
+        "history": args.history,
         "rollout": rollout,
         "weights": weights,
         "space": "standardized latents (checkpoint normalization)",

@@ -123,18 +123,43 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
             None
         };
         let frames: Vec<usize> = (0..episode.length).step_by(args.stride).collect();
+        let image_at = |f: usize| match &donor {
+            Some(d) => d.image(&image_key, f.min(d.length - 1)),
+            None => episode.image(&image_key, f),
+        };
+        // Earlier frames for a foresight with a history, oldest first, clamped to frame 0.
+        let (past, history_stride) = (policy.history_frames() - 1, policy.history_stride());
         for group in frames.chunks(args.batch) {
             let images = group
                 .iter()
-                .map(|&f| match &donor {
-                    Some(d) => d.image(&image_key, f.min(d.length - 1)),
-                    None => episode.image(&image_key, f),
+                .map(|&f| image_at(f))
+                .collect::<Result<Vec<_>, _>>()?;
+            let earlier = group
+                .iter()
+                .map(|&f| {
+                    (1..=past)
+                        .rev()
+                        .map(|k| image_at(f.saturating_sub(k * history_stride)))
+                        .collect::<Result<Vec<_>, _>>()
                 })
                 .collect::<Result<Vec<_>, _>>()?;
+            let histories: Vec<Vec<RgbRef<'_>>> = earlier
+                .iter()
+                .map(|h| {
+                    h.iter()
+                        .map(|image| RgbRef {
+                            width: image.width,
+                            height: image.height,
+                            data: &image.rgb,
+                        })
+                        .collect()
+                })
+                .collect();
             let inputs: Vec<PolicyInput<'_>> = group
                 .iter()
                 .zip(&images)
-                .map(|(&f, image)| PolicyInput {
+                .zip(&histories)
+                .map(|((&f, image), history)| PolicyInput {
                     image: RgbRef {
                         width: image.width,
                         height: image.height,
@@ -142,6 +167,7 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
                     },
                     state: states.row(f),
                     instruction: &instruction,
+                    history,
                 })
                 .collect();
             let out = policy.infer(&inputs, args.seed ^ (call << 20))?;

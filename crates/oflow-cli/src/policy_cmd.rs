@@ -508,6 +508,16 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         for (k, f) in frames.iter_mut().enumerate() {
             f.push(envs[k].render());
         }
+        // A policy whose foresight reads earlier frames gets them from each episode's recent
+        // camera images.
+        let (past, stride) = (policy.history_frames() - 1, policy.history_stride());
+        let mut recent: Vec<RecentFrames> = if past > 0 {
+            envs.iter()
+                .map(|e| RecentFrames::new(e.render(), past * stride))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let mut call = 0u64;
         loop {
             let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].done()).collect();
@@ -520,10 +530,15 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 .iter()
                 .map(|&i| privileged.then(|| envs[i].environment_state()))
                 .collect();
+            let histories: Vec<Vec<RgbRef<'_>>> = active
+                .iter()
+                .map(|&i| recent.get(i).map_or(Vec::new(), |r| r.before(past, stride)))
+                .collect();
             let inputs: Vec<PolicyInput<'_>> = observations
                 .iter()
                 .zip(&env_states)
-                .map(|(o, e)| PolicyInput {
+                .zip(&histories)
+                .map(|((o, e), history)| PolicyInput {
                     image: RgbRef {
                         width: o.image.width,
                         height: o.image.height,
@@ -531,6 +546,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                     },
                     state: e.as_ref().map_or(&o.state[..], |e| &e[..]),
                     instruction: &o.instruction,
+                    history,
                 })
                 .collect();
             let out = policy.infer(&inputs, args.seed ^ (call << 20) ^ task_salt(task.name()))?;
@@ -544,6 +560,9 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                         break;
                     }
                     envs[i].step([action[0], action[1], action[2]])?;
+                    if let Some(r) = recent.get_mut(i) {
+                        r.push(envs[i].render());
+                    }
                     if let Some(f) = frames.get_mut(i) {
                         f.push(envs[i].render());
                     }
@@ -629,4 +648,85 @@ fn task_salt(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
     })
+}
+
+/// The camera images of an episode's last `window + 1` steps (the current one last), from
+/// which a policy's history is taken.
+struct RecentFrames {
+    images: std::collections::VecDeque<oflow_sim::Image>,
+    /// Step of `images[0]`.
+    first_step: usize,
+    window: usize,
+}
+
+impl RecentFrames {
+    fn new(first: oflow_sim::Image, window: usize) -> Self {
+        Self {
+            images: [first].into(),
+            first_step: 0,
+            window,
+        }
+    }
+
+    fn push(&mut self, image: oflow_sim::Image) {
+        self.images.push_back(image);
+        if self.images.len() > self.window + 1 {
+            self.images.pop_front();
+            self.first_step += 1;
+        }
+    }
+
+    /// The `past` images `stride`, 2·`stride`, … steps before the current one, oldest first;
+    /// steps before the episode's start give its first image, as in training.
+    fn before(&self, past: usize, stride: usize) -> Vec<RgbRef<'_>> {
+        let now = self.first_step + self.images.len() - 1;
+        (1..=past)
+            .rev()
+            .map(|k| {
+                let step = now.saturating_sub(k * stride).max(self.first_step);
+                let image = &self.images[step - self.first_step];
+                RgbRef {
+                    width: image.width,
+                    height: image.height,
+                    data: &image.rgb,
+                }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RecentFrames;
+
+    fn image(tag: u8) -> oflow_sim::Image {
+        oflow_sim::Image {
+            width: 1,
+            height: 1,
+            rgb: vec![tag; 3],
+        }
+    }
+
+    #[test]
+    fn history_frames_are_stride_apart_and_clamped_to_the_first() {
+        let tags = |r: &RecentFrames, past, stride| -> Vec<u8> {
+            r.before(past, stride).iter().map(|i| i.data[0]).collect()
+        };
+        // Two earlier frames at stride 3: steps t−6 and t−3.
+        let mut r = RecentFrames::new(image(0), 6);
+        assert_eq!(
+            tags(&r, 2, 3),
+            [0, 0],
+            "at the start every frame is the first"
+        );
+        for step in 1..=4u8 {
+            r.push(image(step));
+        }
+        assert_eq!(tags(&r, 2, 3), [0, 1], "step 4: steps −2 (clamped) and 1");
+        for step in 5..=20u8 {
+            r.push(image(step));
+        }
+        assert_eq!(tags(&r, 2, 3), [14, 17]);
+        assert_eq!(r.images.len(), 7, "only the window is kept");
+    }
 }

@@ -61,6 +61,17 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let policy =
         crate::policy_cmd::load_policy(&args.policy, args.encoder_weights.clone(), &args.device)
             .with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    if policy.history_frames() > 1 {
+        // A request carries one image; a client of the openpi protocol has no key for the
+        // earlier frames, and the server cannot keep them (it is asked every few steps, not
+        // at the history's stride).
+        bail!(
+            "{}: its foresight is conditioned on {} frames ({} control steps apart), and the websocket protocol carries one image per observation; serve a policy with foresight_history = 1, or evaluate this one with `oflow eval`",
+            args.policy.display(),
+            policy.history_frames(),
+            policy.history_stride()
+        );
+    }
     let summary_line = format!(
         "{} policy: {} steps x {} actions, state {}, image {}",
         policy.spec().variant.name(),

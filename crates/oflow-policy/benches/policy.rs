@@ -56,6 +56,8 @@ fn spec(size: &Size) -> PolicySpec {
             },
             mean: vec![0.0; c],
             std: vec![1.0; c],
+            history: 1,
+            history_stride: 0,
         }),
         state_dim: 6,
         state_indices: None,
@@ -182,6 +184,7 @@ fn main() {
                 },
                 state: &state,
                 instruction: "pick up the red block",
+                history: &[],
             };
             let inputs = vec![input; b];
             policy.infer(&inputs, 0).unwrap(); // warm-up

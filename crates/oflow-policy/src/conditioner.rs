@@ -32,6 +32,10 @@ pub struct Conditioner {
     objects: Option<ForesightObjects>,
     /// The privileged diagnostic masks the image tokens out.
     image_tokens: bool,
+    /// Frames [`Conditioner::objects`] reads ([`PolicySpec::history_frames`]).
+    history: usize,
+    /// Control steps between them ([`PolicySpec::history_stride`]).
+    history_stride: usize,
 }
 
 impl Conditioner {
@@ -58,12 +62,24 @@ impl Conditioner {
                 .map(|o| o.with_place_code(spec.object_place_dim))
                 .transpose()?,
             image_tokens: spec.observation == ObservationSource::Camera,
+            history: spec.history_frames(),
+            history_stride: spec.history_stride(),
         })
     }
 
     /// The variant.
     pub fn variant(&self) -> Variant {
         self.variant
+    }
+
+    /// Frames [`Conditioner::objects`] reads: the current one and the foresight's history.
+    pub fn history_frames(&self) -> usize {
+        self.history
+    }
+
+    /// Control steps between the frames [`Conditioner::objects`] reads (0 for one frame).
+    pub fn history_stride(&self) -> usize {
+        self.history_stride
     }
 
     /// The foresight model with its factorizer, when the variant has one.
@@ -94,29 +110,44 @@ impl Conditioner {
 
     /// The variant's object tokens (`None` for `plain`).
     ///
+    /// `frames` are the raw latents of the frames the variant reads, oldest first and the
+    /// current one last: [`PolicySpec::history_frames`] of them (the foresight rolls out from
+    /// all of them; `no-foresight` reads the last).
+    ///
     /// # Shapes
-    /// `latents`: raw `[B, L, C]` → tokens `[B, N, C]`: `oflow` N = M·ΣK, `no-foresight`
+    /// `frames`: raw `[B, H, L, C]` → tokens `[B, N, C]`: `oflow` N = M·ΣK, `no-foresight`
     /// N = ΣK, `no-oa` N = M·L/pool².
     pub fn objects(
         &self,
-        latents: Tensor<3>,
+        frames: Tensor<4>,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Option<ObjectTokens>, FrozenTimings), PolicyError> {
         let mut timings = FrozenTimings::default();
         let Some(objects) = &self.objects else {
             return Ok((None, timings));
         };
+        let [b, h, l, c] = frames.dims();
+        if h != self.history {
+            return Err(PolicyError::Shape(format!(
+                "{h} frames of latents for variant '{}', which reads {} (the foresight's history)",
+                self.variant.name(),
+                self.history
+            )));
+        }
         let tokens = match self.variant {
             Variant::Plain => return Ok((None, timings)),
             Variant::NoForesight => {
                 let start = Instant::now();
-                let t = objects.current(latents)?;
+                let current = frames
+                    .slice([0..b, h - 1..h, 0..l, 0..c])
+                    .reshape([b, l, c]);
+                let t = objects.current(current)?;
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }
             Variant::Oflow => {
                 let start = Instant::now();
-                let frames = objects.rollout_raw(latents, rng)?;
+                let frames = objects.rollout_history(frames, rng)?;
                 timings.foresight_ms = elapsed_ms4(start, &frames);
                 let start = Instant::now();
                 let t = objects.prototypes(frames)?;
@@ -125,7 +156,7 @@ impl Conditioner {
             }
             Variant::NoOa => {
                 let start = Instant::now();
-                let frames = objects.rollout_raw(latents, rng)?;
+                let frames = objects.rollout_history(frames, rng)?;
                 timings.foresight_ms = elapsed_ms4(start, &frames);
                 let start = Instant::now();
                 let t = pooled_patches(frames, self.grid, self.patch_pool, objects.place_dim())?;

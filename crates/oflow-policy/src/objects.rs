@@ -131,17 +131,31 @@ impl ForesightObjects {
         current: Tensor<3>,
         rng: &mut ChaCha8Rng,
     ) -> Result<Tensor<4>, PolicyError> {
-        let [_, _, c] = current.dims();
+        self.rollout_history(current.unsqueeze_dim::<4>(1), rng)
+    }
+
+    /// The M predicted frames after a history of raw frames (oldest first, the current one
+    /// last), in the raw latent space.
+    ///
+    /// # Shapes
+    /// `history`: raw latents `[B, H, L, C]` → `[B, M, L, C]`.
+    pub fn rollout_history(
+        &self,
+        history: Tensor<4>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Tensor<4>, PolicyError> {
+        let c = history.dims()[3];
         if c != self.mean.len() {
             return Err(PolicyError::Shape(format!(
-                "current latents of width {c}, the foresight model expects {}",
+                "history latents of width {c}, the foresight model expects {}",
                 self.mean.len()
             )));
         }
-        let (mean, std) = self.stats(&current.device());
-        let history = ((current - mean.clone()) / std.clone()).unsqueeze_dim::<4>(1);
+        let (mean, std) = self.stats(&history.device());
+        let (mean, std) = (mean.unsqueeze_dim::<4>(0), std.unsqueeze_dim::<4>(0));
+        let history = (history - mean.clone()) / std.clone();
         let predicted = self.model.rollout(history, &self.rollout, rng)?;
-        Ok(predicted * std.unsqueeze_dim::<4>(0) + mean.unsqueeze_dim::<4>(0))
+        Ok(predicted * std + mean)
     }
 
     /// Hierarchical prototypes of every frame.
@@ -353,6 +367,70 @@ mod tests {
         let now = objects.current(current).unwrap();
         assert_eq!(now.tokens.dims(), [2, 3, 4]);
         assert_eq!((now.frames, now.levels), (vec![0, 0, 0], vec![0, 1, 1]));
+    }
+
+    /// A history of several frames is standardized frame by frame and reaches the model
+    /// whole: the same as rolling the model out by hand, and unlike the current frame alone.
+    #[test]
+    fn a_history_of_frames_is_standardized_and_rolled_out_whole() {
+        use burn::nn::LinearConfig;
+        let device = Device::flex();
+        // The zero-initialized layers replaced by random ones, so the prediction depends on
+        // what the model is given.
+        let mut model = tiny().init_seeded(3, &device).unwrap();
+        let d = tiny().hidden;
+        for block in &mut model.blocks {
+            block.ada_ln_modulation = LinearConfig::new(d, 6 * d).init(&device);
+        }
+        model.final_layer.ada_ln_modulation = LinearConfig::new(d, 2 * d).init(&device);
+        model.final_layer.linear = LinearConfig::new(d, tiny().latent_dim).init(&device);
+        let rollout = RolloutConfig {
+            frames: 2,
+            steps: 2,
+            kv_cache: true,
+        };
+        let (mean, std) = (vec![1.0, -2.0, 0.5, 3.0], vec![2.0, 0.5, 1.0, 4.0]);
+        let objects = ForesightObjects::new(
+            model.clone(),
+            rollout,
+            mean,
+            std,
+            FactorizerConfig::default(),
+        )
+        .unwrap();
+        let history = Tensor::<4>::random([2, 3, 6, 4], Distribution::Normal(0.0, 3.0), &device);
+        let got = objects
+            .rollout_history(history.clone(), &mut ChaCha8Rng::seed_from_u64(9))
+            .unwrap();
+        assert_eq!(got.dims(), [2, 2, 6, 4]);
+        let (m, s) = objects.stats(&device);
+        let (m, s) = (m.unsqueeze_dim::<4>(0), s.unsqueeze_dim::<4>(0));
+        let by_hand = model
+            .rollout(
+                (history.clone() - m.clone()) / s.clone(),
+                &rollout,
+                &mut ChaCha8Rng::seed_from_u64(9),
+            )
+            .unwrap()
+            * s
+            + m;
+        let diff: f32 = (got.clone() - by_hand).abs().max().into_scalar();
+        assert!(diff < 1e-5, "{diff}");
+        let current = history.slice([0..2, 2..3, 0..6, 0..4]).reshape([2, 6, 4]);
+        let alone = objects
+            .rollout_raw(current, &mut ChaCha8Rng::seed_from_u64(9))
+            .unwrap();
+        let diff: f32 = (got - alone).abs().max().into_scalar();
+        assert!(
+            diff > 1e-3,
+            "the earlier frames must change the prediction ({diff})"
+        );
+        let wrong = Tensor::<4>::zeros([1, 2, 6, 3], &device);
+        let e = objects
+            .rollout_history(wrong, &mut ChaCha8Rng::seed_from_u64(0))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("width 3") && e.contains("expects 4"), "{e}");
     }
 
     #[test]

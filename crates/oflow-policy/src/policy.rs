@@ -34,6 +34,12 @@ pub struct PolicyInput<'a> {
     pub state: &'a [f32],
     /// The language instruction.
     pub instruction: &'a str,
+    /// Earlier camera images, oldest first, for a policy whose foresight is conditioned on
+    /// several frames: [`Policy::history_frames`] − 1 of them, the last one
+    /// [`Policy::history_stride`] control steps before `image`, each one that many before the
+    /// next. Where an episode is younger than that, repeat its first image (as training
+    /// does). Empty for every other policy.
+    pub history: &'a [RgbRef<'a>],
 }
 
 /// Milliseconds per stage of one [`Policy::infer`] call (for the whole batch).
@@ -237,6 +243,17 @@ impl Policy {
         &self.normalization
     }
 
+    /// Camera frames one observation carries: the current image and
+    /// [`PolicyInput::history`] (1 unless the foresight is conditioned on several frames).
+    pub fn history_frames(&self) -> usize {
+        self.spec.history_frames()
+    }
+
+    /// Control steps between consecutive frames of an observation's history (0 without one).
+    pub fn history_stride(&self) -> usize {
+        self.spec.history_stride()
+    }
+
     /// Actions per chunk.
     pub fn horizon(&self) -> usize {
         self.spec.head.action_horizon
@@ -303,6 +320,24 @@ impl Policy {
                     ),
                 });
             }
+            let past = self.spec.history_frames() - 1;
+            if input.history.len() != past {
+                return Err(PolicyError::Input {
+                    key: "history".into(),
+                    message: format!(
+                        "observation {i} has {} earlier images, the policy reads {past} ({})",
+                        input.history.len(),
+                        if past == 0 {
+                            "its foresight is conditioned on the current frame alone".to_string()
+                        } else {
+                            format!(
+                                "{} control steps apart, oldest first; repeat an episode's first image where it is younger",
+                                self.spec.history_stride()
+                            )
+                        }
+                    ),
+                });
+            }
             if let Some(v) = input.state.iter().find(|v| !v.is_finite()) {
                 return Err(PolicyError::Input {
                     key: "state".into(),
@@ -311,15 +346,25 @@ impl Policy {
             }
         }
         let start = Instant::now();
-        let images: Vec<RgbRef<'_>> = inputs.iter().map(|i| i.image).collect();
-        let latents =
-            self.encoder
-                .encode(&images, &self.device)
-                .map_err(|e| PolicyError::Input {
-                    key: "image".into(),
-                    message: e.to_string(),
-                })?;
-        let [_, l, _] = latents.dims();
+        // Every observation's frames, oldest first, in one batch: [B·H] images.
+        let frames = self.spec.history_frames();
+        let images: Vec<RgbRef<'_>> = inputs
+            .iter()
+            .flat_map(|i| i.history.iter().copied().chain([i.image]))
+            .collect();
+        let all = self
+            .encoder
+            .encode(&images, &self.device)
+            .map_err(|e| PolicyError::Input {
+                key: "image".into(),
+                message: e.to_string(),
+            })?;
+        let [_, l, c] = all.dims();
+        let all = all.reshape([b, frames, l, c]);
+        let latents = all
+            .clone()
+            .slice([0..b, frames - 1..frames, 0..l, 0..c])
+            .reshape([b, l, c]);
         let [rows, cols] = self.spec.grid;
         if l != rows * cols {
             return Err(PolicyError::Input {
@@ -337,7 +382,7 @@ impl Policy {
 
         let (objects, frozen) = self
             .conditioner
-            .objects(latents.clone(), &mut rng_for(seed, 0, Stream::Sampling))?;
+            .objects(all, &mut rng_for(seed, 0, Stream::Sampling))?;
         latency.foresight_ms = frozen.foresight_ms;
         latency.factorize_ms = frozen.factorize_ms;
 

@@ -130,6 +130,24 @@ pub struct ForesightSpec {
     pub mean: Vec<f32>,
     /// Per-channel latent std it was trained with.
     pub std: Vec<f32>,
+    /// **\[ours\]** Frames the rollout is conditioned on: the current one and `history - 1`
+    /// earlier ones, `history_stride` control steps apart. 1 (the default) is the paper's
+    /// "conditioned on the current observation"; one frame cannot show motion (a belt's
+    /// speed, a ball's velocity), so the predicted frames can only guess it.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub history: usize,
+    /// Control steps between history frames: the stride stage I was trained at (0 when
+    /// `history` is 1).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub history_stride: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 /// Everything needed to rebuild a policy's modules (weights aside).
@@ -185,6 +203,25 @@ fn is_camera(o: &ObservationSource) -> bool {
 }
 
 impl PolicySpec {
+    /// Camera frames one inference reads: the current one plus the foresight's history
+    /// (1 unless the variant rolls out a foresight model conditioned on several frames).
+    pub fn history_frames(&self) -> usize {
+        match &self.foresight {
+            Some(f) if self.variant.uses_foresight() => f.history,
+            _ => 1,
+        }
+    }
+
+    /// Control steps between consecutive frames of [`history_frames`](Self::history_frames)
+    /// (0 when it is 1).
+    pub fn history_stride(&self) -> usize {
+        if self.history_frames() > 1 {
+            self.foresight.as_ref().map_or(0, |f| f.history_stride)
+        } else {
+            0
+        }
+    }
+
     /// The object branch the head needs for this variant.
     pub fn object_branch(&self) -> Option<ObjectBranchConfig> {
         let latent_dim = self.vl.encoder_dim + self.object_place_dim;
@@ -289,6 +326,12 @@ impl PolicySpec {
                 return bad(format!(
                     "the foresight model's latent_dim = {} differs from vl.encoder_dim = {}",
                     f.model.latent_dim, self.vl.encoder_dim
+                ));
+            }
+            (Some(f), _) if f.history == 0 || (f.history > 1 && f.history_stride == 0) => {
+                return bad(format!(
+                    "foresight.history = {} with history_stride = {}: the history needs at least the current frame, and earlier frames a stride of at least 1 control step",
+                    f.history, f.history_stride
                 ));
             }
             (Some(f), _) if f.model.grid != self.grid => {
@@ -465,6 +508,68 @@ mod tests {
         let err = spec.validate().unwrap_err().to_string();
         assert!(
             err.contains("object_place_dim = 6") && err.contains("multiple of 4"),
+            "{err}"
+        );
+    }
+
+    /// Files written before the history existed read as history 1, and history 1 writes
+    /// nothing new; the variants that roll out read the history, the others one frame; a
+    /// history without a stride is refused by name.
+    #[test]
+    fn the_foresight_history_defaults_to_the_current_frame_and_needs_a_stride() {
+        let model = ForesightConfig::paper();
+        let foresight = ForesightSpec {
+            model: model.clone(),
+            rollout: RolloutConfig::default(),
+            mean: vec![0.0; model.latent_dim],
+            std: vec![1.0; model.latent_dim],
+            history: 1,
+            history_stride: 0,
+        };
+        let text = serde_json::to_string(&foresight).unwrap();
+        assert!(!text.contains("history"), "{text}");
+        let back: ForesightSpec = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, foresight);
+
+        let mut spec = PolicySpec {
+            variant: Variant::Oflow,
+            head: ActionHeadConfig::gr00t_n15(),
+            factorizer: FactorizerConfig::default(),
+            patch_pool: 1,
+            vl: StandInConfig {
+                encoder_dim: model.latent_dim,
+                ..StandInConfig::default()
+            },
+            encoder: EncoderSpec::PixelPatch(Default::default()),
+            grid: model.grid,
+            foresight: Some(ForesightSpec {
+                history: 2,
+                history_stride: 4,
+                ..foresight
+            }),
+            state_dim: 2,
+            state_indices: None,
+            action_dim: 2,
+            embodiment: 0,
+            observation: Default::default(),
+            object_place_dim: 0,
+        };
+        spec.vl.width = spec.head.backbone_embedding_dim;
+        spec.head.objects = spec.object_branch();
+        spec.validate().unwrap();
+        assert_eq!((spec.history_frames(), spec.history_stride()), (2, 4));
+        let text = serde_json::to_string(spec.foresight.as_ref().unwrap()).unwrap();
+        assert!(text.contains(r#""history":2,"history_stride":4"#), "{text}");
+        spec.variant = Variant::NoForesight;
+        spec.head.objects = spec.object_branch();
+        assert_eq!((spec.history_frames(), spec.history_stride()), (1, 0));
+        spec.variant = Variant::NoOa;
+        spec.head.objects = spec.object_branch();
+        assert_eq!(spec.history_frames(), 2);
+        spec.foresight.as_mut().unwrap().history_stride = 0;
+        let err = spec.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("foresight.history = 2") && err.contains("history_stride = 0"),
             "{err}"
         );
     }

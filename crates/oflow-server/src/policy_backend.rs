@@ -57,6 +57,7 @@ impl Backend for PolicyBackend {
                 },
                 state: &o.state,
                 instruction: &o.prompt,
+                history: &[],
             })
             .collect();
         self.policy

@@ -103,10 +103,20 @@ pub struct PolicyTemplate {
     /// paper's prototypes alone; see `PolicySpec::object_place_dim`). `plain` ignores it.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub object_place_dim: usize,
+    /// **\[ours\]** Frames the foresight rollout is conditioned on (default 1: the current
+    /// one, the paper's setting): the current frame and `foresight_history − 1` earlier ones
+    /// at stage I's stride. Read by the variants that roll out (`oflow`, `no-oa`); see
+    /// `ForesightSpec::history`.
+    #[serde(default = "d_one", skip_serializing_if = "is_one")]
+    pub foresight_history: usize,
 }
 
 fn is_zero(v: &usize) -> bool {
     *v == 0
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 /// Optimization settings of stage II (`[train]`); defaults are GR00T's fine-tuning recipe.
@@ -231,6 +241,8 @@ pub struct FrozenForesight {
     pub objects: ForesightObjects,
     /// What the policy records of it.
     pub spec: ForesightSpec,
+    /// Control steps between the frames it was trained on (`[train] stride`).
+    pub stride: usize,
 }
 
 /// The frozen inputs of stage II: the encoder the latents came from and, for every variant
@@ -301,6 +313,12 @@ pub fn load_foresight(
         .map_err(|e| bad(format!("oflow.config.encoder: {e}")))?;
     let rollout: RolloutConfig = oflow_core::config::from_json_value(config["rollout"].clone())
         .map_err(|e| bad(format!("oflow.config.rollout: {e}")))?;
+    let stride = config["train"]["stride"].as_u64().filter(|s| *s > 0).ok_or_else(|| {
+        bad(format!(
+            "oflow.config.train.stride is {}, expected the control steps between the frames stage I was trained on (>= 1)",
+            config["train"]["stride"]
+        ))
+    })? as usize;
     let objects = ForesightObjects::load(path, factorizer, device)?;
     let model = objects.model().config().clone();
     if model.latent_dim != m.dim || model.grid != m.grid {
@@ -315,6 +333,8 @@ pub fn load_foresight(
         rollout,
         mean: mean.to_vec(),
         std: std.to_vec(),
+        history: 1,
+        history_stride: 0,
     };
     Ok(Frozen {
         encoder,
@@ -324,6 +344,7 @@ pub fn load_foresight(
             sha256: sha256_file(path)?,
             objects,
             spec,
+            stride,
         }),
     })
 }
@@ -488,6 +509,32 @@ impl PolicyData {
         &self.normalization
     }
 
+    /// Raw latents of samples and of the `frames − 1` frames before each, `stride` apart in
+    /// its episode (oldest first, clamped to the episode's first frame, as at inference).
+    ///
+    /// # Shapes
+    /// → `[B, frames, L, C]`.
+    fn history(
+        &self,
+        picks: &[usize],
+        frames: usize,
+        stride: usize,
+        device: &Device,
+    ) -> Result<Tensor<4>, TrainError> {
+        // Samples lie episode by episode, frame by frame: frame f − d of sample i's episode
+        // is sample i − d.
+        let expanded: Vec<usize> = picks
+            .iter()
+            .flat_map(|&i| {
+                let frame = self.samples[i].frame;
+                (0..frames).rev().map(move |k| i - (k * stride).min(frame))
+            })
+            .collect();
+        let all = self.latents(&expanded, device)?;
+        let [_, l, c] = all.dims();
+        Ok(all.reshape([picks.len(), frames, l, c]))
+    }
+
     /// Raw latents of samples `[B, L, C]`.
     fn latents(&self, picks: &[usize], device: &Device) -> Result<Tensor<3>, TrainError> {
         let m = self.cache.manifest();
@@ -542,7 +589,14 @@ pub fn resolve_spec(
 ) -> Result<PolicySpec, TrainError> {
     let foresight = match (&frozen.foresight, template.variant) {
         (_, Variant::Plain) => None,
-        (Some(f), _) => Some(f.spec.clone()),
+        (Some(f), v) => {
+            let mut spec = f.spec.clone();
+            if v.uses_foresight() && template.foresight_history != 1 {
+                spec.history = template.foresight_history;
+                spec.history_stride = f.stride;
+            }
+            Some(spec)
+        }
         (None, v) => {
             return Err(TrainError::Config(format!(
                 "variant '{}' attends to object tokens and needs the foresight checkpoint (--foresight)",
@@ -824,6 +878,7 @@ pub fn train_policy(
     let frozen_device = device.clone();
     let foresight_model = objects.as_ref().map(|o| o.model().clone());
     let conditioner = Conditioner::new(&spec, objects, &frozen_device)?;
+    let (history, history_stride) = (conditioner.history_frames(), conditioner.history_stride());
     let run = Run {
         dir,
         spec: &spec,
@@ -898,11 +953,14 @@ pub fn train_policy(
             .iter()
             .map(|&i| data.instructions[data.samples[i].instruction].as_str())
             .collect();
-        let vl = conditioner.vl(latents.clone(), &instructions)?;
+        let vl = conditioner.vl(latents, &instructions)?;
         let objects = match &precomputed {
             Some(p) => Some(p.batch(&picks, &train_device)),
             None => conditioner
-                .objects(latents, &mut rng_for(t.seed, step, Stream::Sampling))?
+                .objects(
+                    data.history(&picks, history, history_stride, &frozen_device)?,
+                    &mut rng_for(t.seed, step, Stream::Sampling),
+                )?
                 .0
                 .map(|o| ObjectTokens {
                     tokens: move_to(o.tokens, &train_device),
@@ -1076,10 +1134,12 @@ fn precompute(
     let mut tokens = Vec::new();
     let mut layout = None;
     let all: Vec<usize> = (0..n).collect();
+    let frames = conditioner.history_frames();
+    let stride = conditioner.history_stride();
     for (chunk, picks) in all.chunks(PRECOMPUTE_BATCH).enumerate() {
-        let latents = data.latents(picks, device)?;
+        let history = data.history(picks, frames, stride, device)?;
         let (objects, _) =
-            conditioner.objects(latents, &mut rng_for(seed, chunk as u64, Stream::Sampling))?;
+            conditioner.objects(history, &mut rng_for(seed, chunk as u64, Stream::Sampling))?;
         let objects = objects.expect("a variant with object tokens");
         let [_, per, c] = objects.tokens.dims();
         layout.get_or_insert((per * c, objects.frames.clone(), objects.levels.clone(), per));

@@ -47,6 +47,7 @@ fn push_input(image: &[u8]) -> PolicyInput<'_> {
         },
         state: &[3.0, 1.0],
         instruction: "push",
+        history: &[],
     }
 }
 
@@ -211,6 +212,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             state_indices: None,
             observation: Default::default(),
             object_place_dim: 0,
+            foresight_history: 1,
         },
         train: PolicyTrainSettings {
             steps,
@@ -720,6 +722,7 @@ fn the_privileged_state_policy_ignores_images_and_needs_the_column() {
             },
             state: &[3.0, 1.0, 6.0],
             instruction: "push",
+            history: &[],
         }];
         policy.infer(&inputs, 11).unwrap().actions.remove(0)
     };
@@ -766,4 +769,71 @@ fn the_privileged_state_policy_ignores_images_and_needs_the_column() {
         .unwrap()
         .to_string();
     assert!(e.contains("observation.environment_state"), "{e}");
+}
+
+/// A foresight conditioned on two frames: the policy records the history and stage I's
+/// stride, trains with the object tokens precomputed or not, reads the earlier image (another
+/// one changes the chunk) and refuses an observation without it by name. `no-foresight`
+/// rolls nothing out and keeps reading one frame.
+#[test]
+fn a_foresight_history_reads_earlier_frames_at_stage_ones_stride() {
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    // Enough steps for the zero-initialized object branch to pass its tokens on (its
+    // output projection moves first, its values only after).
+    let mut c = config(Variant::Oflow, 12);
+    c.policy.foresight_history = 2;
+    train(tmp.path(), 0, &c, "history", PolicyRunOptions::default()).unwrap();
+    c.train.precompute = false;
+    train(
+        tmp.path(),
+        0,
+        &c,
+        "history-live",
+        PolicyRunOptions::default(),
+    )
+    .unwrap();
+    let file = tmp.path().join("history").join(POLICY_FILE);
+    let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
+    assert_eq!(policy.history_frames(), 2);
+    assert_eq!(
+        policy.history_stride(),
+        2,
+        "the setup's stage I trains at stride 2"
+    );
+    let (current, a, b) = (frame(4, 0), frame(0, 0), frame(7, 1));
+    let with = |earlier: &[u8]| -> Vec<f32> {
+        let history = [RgbRef {
+            width: SIDE as u32,
+            height: SIDE as u32,
+            data: earlier,
+        }];
+        let input = PolicyInput {
+            history: &history,
+            ..push_input(&current)
+        };
+        policy.infer(&[input], 3).unwrap().actions.remove(0)
+    };
+    assert_eq!(with(&a), with(&a), "the same inputs give the same chunk");
+    assert_ne!(
+        with(&a),
+        with(&b),
+        "the earlier frame must reach the rollout"
+    );
+    let e = policy
+        .infer(&[push_input(&current)], 3)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("'history'") && e.contains("0 earlier images") && e.contains("reads 1"),
+        "{e}"
+    );
+
+    let mut c = config(Variant::NoForesight, 3);
+    c.policy.foresight_history = 2;
+    train(tmp.path(), 0, &c, "nf", PolicyRunOptions::default()).unwrap();
+    let file = tmp.path().join("nf").join(POLICY_FILE);
+    let policy = Policy::load(&file, &LoadOptions::default(), &device).unwrap();
+    assert_eq!(policy.history_frames(), 1);
+    policy.infer(&[push_input(&current)], 3).unwrap();
 }

@@ -126,7 +126,7 @@ impl Conditioner {
         let Some(objects) = &self.objects else {
             return Ok((None, timings));
         };
-        let [b, h, l, c] = frames.dims();
+        let h = frames.dims()[1];
         if h != self.history {
             return Err(PolicyError::Shape(format!(
                 "{h} frames of latents for variant '{}', which reads {} (the foresight's history)",
@@ -138,10 +138,7 @@ impl Conditioner {
             Variant::Plain => return Ok((None, timings)),
             Variant::NoForesight => {
                 let start = Instant::now();
-                let current = frames
-                    .slice([0..b, h - 1..h, 0..l, 0..c])
-                    .reshape([b, l, c]);
-                let t = objects.current(current)?;
+                let t = objects.current(current_frame(frames))?;
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }
@@ -204,6 +201,17 @@ pub fn pooled_patches(
         frames: (0..m).flat_map(|f| std::iter::repeat_n(f, per)).collect(),
         levels: vec![0; m * per],
     })
+}
+
+/// The current (last) frame of a window of frames, oldest first.
+///
+/// # Shapes
+/// `frames`: `[B, H, L, C]` → `[B, L, C]`.
+pub fn current_frame(frames: Tensor<4>) -> Tensor<3> {
+    let [b, h, l, c] = frames.dims();
+    frames
+        .slice([0..b, h - 1..h, 0..l, 0..c])
+        .reshape([b, l, c])
 }
 
 // Reading one value waits for the backend, so a timing covers the work, not its enqueueing.

@@ -45,7 +45,7 @@ mod objects;
 mod policy;
 mod spec;
 
-pub use conditioner::{Conditioner, FrozenTimings, pooled_patches};
+pub use conditioner::{Conditioner, FrozenTimings, current_frame, pooled_patches};
 pub use objects::{ForesightObjects, append_places, patch_place};
 pub use policy::{Inference, Latency, LoadOptions, Policy, PolicyInput};
 pub use spec::{ForesightSpec, MinMax, Normalization, ObservationSource, PolicySpec, Variant};

@@ -322,27 +322,33 @@ mod tests {
         }
     }
 
-    #[test]
-    fn coarsest_prototype_is_the_raw_mean_of_each_predicted_frame() {
-        let device = Device::flex();
-        let model = tiny().init_seeded(3, &device).unwrap();
+    /// `model` behind a 2-frame, 2-step rollout and a standardization far from the identity,
+    /// so that a missed (de)standardization shows.
+    fn standardized(
+        model: Foresight,
+        factorizer: FactorizerConfig,
+    ) -> (ForesightObjects, RolloutConfig) {
         let rollout = RolloutConfig {
             frames: 2,
             steps: 2,
             kv_cache: true,
         };
         let (mean, std) = (vec![1.0, -2.0, 0.5, 3.0], vec![2.0, 0.5, 1.0, 4.0]);
-        let objects = ForesightObjects::new(
+        let objects = ForesightObjects::new(model, rollout, mean, std, factorizer).unwrap();
+        (objects, rollout)
+    }
+
+    #[test]
+    fn coarsest_prototype_is_the_raw_mean_of_each_predicted_frame() {
+        let device = Device::flex();
+        let model = tiny().init_seeded(3, &device).unwrap();
+        let (objects, rollout) = standardized(
             model.clone(),
-            rollout,
-            mean.clone(),
-            std.clone(),
             FactorizerConfig {
                 levels: vec![1, 2],
                 ..Default::default()
             },
-        )
-        .unwrap();
+        );
         let current = Tensor::<3>::random([2, 6, 4], Distribution::Normal(0.0, 3.0), &device);
         let tokens = objects
             .predicted(current.clone(), &mut ChaCha8Rng::seed_from_u64(9))
@@ -384,20 +390,7 @@ mod tests {
         }
         model.final_layer.ada_ln_modulation = LinearConfig::new(d, 2 * d).init(&device);
         model.final_layer.linear = LinearConfig::new(d, tiny().latent_dim).init(&device);
-        let rollout = RolloutConfig {
-            frames: 2,
-            steps: 2,
-            kv_cache: true,
-        };
-        let (mean, std) = (vec![1.0, -2.0, 0.5, 3.0], vec![2.0, 0.5, 1.0, 4.0]);
-        let objects = ForesightObjects::new(
-            model.clone(),
-            rollout,
-            mean,
-            std,
-            FactorizerConfig::default(),
-        )
-        .unwrap();
+        let (objects, rollout) = standardized(model.clone(), FactorizerConfig::default());
         let history = Tensor::<4>::random([2, 3, 6, 4], Distribution::Normal(0.0, 3.0), &device);
         let got = objects
             .rollout_history(history.clone(), &mut ChaCha8Rng::seed_from_u64(9))

@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::checkpoint::{
     self, KEY_ENCODER_DIGEST, KEY_FORESIGHT_SHA256, PolicyHeader, PolicyWeights,
 };
-use crate::{Conditioner, ForesightObjects, Normalization, PolicyError, PolicySpec};
+use crate::{Conditioner, ForesightObjects, Normalization, PolicyError, PolicySpec, current_frame};
 
 /// How to load a policy.
 #[derive(Debug, Clone, Default)]
@@ -361,10 +361,7 @@ impl Policy {
             })?;
         let [_, l, c] = all.dims();
         let all = all.reshape([b, frames, l, c]);
-        let latents = all
-            .clone()
-            .slice([0..b, frames - 1..frames, 0..l, 0..c])
-            .reshape([b, l, c]);
+        let latents = current_frame(all.clone());
         let [rows, cols] = self.spec.grid;
         if l != rows * cols {
             return Err(PolicyError::Input {

@@ -44,7 +44,7 @@ use oflow_nn::params::stable_param_ids;
 use oflow_policy::checkpoint::{self, PolicyWeights};
 use oflow_policy::{
     Conditioner, ForesightObjects, ForesightSpec, MinMax, Normalization, ObservationSource,
-    PolicySpec, Variant,
+    PolicySpec, Variant, current_frame,
 };
 use oflow_vl::StandInConfig;
 use rand::Rng;
@@ -948,7 +948,11 @@ pub fn train_policy(
         let b = t.batch_size;
         let mut pick_rng = rng_for(t.seed, step, Stream::Batch);
         let picks = data.draw(b, t.sampling, &mut pick_rng);
-        let latents = data.latents(&picks, &frozen_device)?;
+        // One read of the frames the object tokens need (the current one alone when they
+        // were precomputed); the VL tokens read the current frame of it.
+        let frames = if precomputed.is_some() { 1 } else { history };
+        let window = data.history(&picks, frames, history_stride, &frozen_device)?;
+        let latents = current_frame(window.clone());
         let instructions: Vec<&str> = picks
             .iter()
             .map(|&i| data.instructions[data.samples[i].instruction].as_str())
@@ -957,10 +961,7 @@ pub fn train_policy(
         let objects = match &precomputed {
             Some(p) => Some(p.batch(&picks, &train_device)),
             None => conditioner
-                .objects(
-                    data.history(&picks, history, history_stride, &frozen_device)?,
-                    &mut rng_for(t.seed, step, Stream::Sampling),
-                )?
+                .objects(window, &mut rng_for(t.seed, step, Stream::Sampling))?
                 .0
                 .map(|o| ObjectTokens {
                     tokens: move_to(o.tokens, &train_device),

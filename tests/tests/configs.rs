@@ -55,6 +55,7 @@ fn stage2_configs_parse_and_fit_their_variants() {
         "tiny-policy.toml",
         "demo-policy.toml",
         "base-policy.toml",
+        "base-policy-continue.toml",
         "metaworld-policy.toml",
     ] {
         let policy: PolicyTemplate = section(file, "policy");
@@ -73,6 +74,41 @@ fn stage2_configs_parse_and_fit_their_variants() {
     for file in ["tiny.toml", "tiny-dinov2.toml", "demo.toml"] {
         let model: ForesightConfig = section(file, "model");
         model.validate().unwrap_or_else(|e| panic!("{file}: {e}"));
+    }
+}
+
+/// The stand-in reads an instruction's first `max_words` words: every simulator config's
+/// window holds every task's whole instruction (12 words cut `conveyor-pick`'s zone color).
+#[test]
+fn simulator_policy_configs_read_whole_instructions() {
+    use oflow_sim::{Env, EnvConfig, Task};
+    use oflow_trainer::stage2::PolicyTemplate;
+    let longest = Task::ALL
+        .iter()
+        .flat_map(|&task| (0..20).map(move |seed| (task, seed)))
+        .map(|(task, seed)| {
+            let text = Env::new(EnvConfig::new(task, seed))
+                .unwrap()
+                .observation()
+                .instruction;
+            (oflow_vl::words(&text).len(), text)
+        })
+        .max()
+        .unwrap();
+    assert_eq!(longest.0, 14, "{}", longest.1);
+    for file in [
+        "tiny-policy.toml",
+        "demo-policy.toml",
+        "base-policy.toml",
+        "base-policy-continue.toml",
+    ] {
+        let policy: PolicyTemplate = section(file, "policy");
+        assert!(
+            policy.vl.max_words >= longest.0,
+            "{file}: vl.max_words = {} cuts \"{}\"",
+            policy.vl.max_words,
+            longest.1
+        );
     }
 }
 
@@ -153,7 +189,7 @@ fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
 /// The SHA-256 of `configs/policies/sim-plain-base.safetensors`, also stated in docs/POLICY.md.
 /// Retraining the base (`cargo xtask train-base --install`) changes both.
 const SHIPPED_BASE_SHA256: &str =
-    "d29ed00ad8a5a594b39a1b4ed6027fd966c8a1fcce10934d4913ee0ee3d8b716";
+    "2860e126dd544852900251888800ac3d7eb2ca607f6320cef252958555916c1d";
 
 #[test]
 fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
@@ -168,9 +204,14 @@ fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
     // The demo fine-tunes it with demo-policy.toml: the inputs it learned must be the same.
     let base: toml::Value = section("base-policy.toml", "policy");
     let demo: toml::Value = section("demo-policy.toml", "policy");
+    let second: toml::Value = section("base-policy-continue.toml", "policy");
     assert_eq!(
         base, demo,
         "configs/base-policy.toml and configs/demo-policy.toml: [policy] differs"
+    );
+    assert_eq!(
+        base, second,
+        "configs/base-policy.toml and configs/base-policy-continue.toml: [policy] differs"
     );
     // Its encoder path is relative to the file, so it loads from any checkout and current
     // folder; loading rebuilds that encoder and checks it is the one the base was trained on.

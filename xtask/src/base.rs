@@ -3,9 +3,13 @@
 //! fine-tunes GR00T N1.5; this project has no pretrained VLA, so it ships its own base).
 //!
 //! It runs what a person could type: `oflow sim collect` ([`BASE_EPISODES_PER_TASK`] expert
-//! demonstrations of every task, seed 0), `oflow encode-dataset` with the shipped encoder, and
-//! `oflow train-policy --variant plain --config configs/base-policy.toml`, resuming whatever an
-//! interrupted run left. `--install` then writes the result to [`SHIPPED_BASE`] with the
+//! demonstrations of every task, seed 0), `oflow encode-dataset` with the shipped encoder,
+//! `oflow train-policy --variant plain --config configs/base-policy.toml` (the first phase, in
+//! `policy/`), then the same with `configs/base-policy-continue.toml` and `--init` the first
+//! phase's result (the second, in `continue/`), resuming whatever an interrupted run left.
+//! `--continue-from FILE` skips the first phase and continues FILE instead: the shipped base
+//! is the second phase run on the earlier shipped base, whose first phase read 12 words of
+//! each instruction (docs/POLICY.md). `--install` then writes the result to [`SHIPPED_BASE`] with the
 //! paths in its recorded config made portable (the encoder folder relative to the installed
 //! file, the dataset relative to the workspace), and prints its SHA-256 for docs/POLICY.md and
 //! the test that checks it. It does not evaluate the base: `oflow eval` does.
@@ -21,8 +25,10 @@ use crate::{cargo, oflow_bin, phase, root, run_cmd};
 
 /// The shipped base, relative to the workspace root.
 pub(crate) const SHIPPED_BASE: &str = "configs/policies/sim-plain-base.safetensors";
-/// The base's stage-II config (its `[train]` is the base's whole schedule).
+/// The base's first stage-II phase, from scratch.
 pub(crate) const BASE_CONFIG: &str = "configs/base-policy.toml";
+/// The base's second phase, from the first phase's policy (`--init`).
+pub(crate) const BASE_CONTINUE_CONFIG: &str = "configs/base-policy-continue.toml";
 /// The encoder the shipped base reads (configs/demo.toml's `[encoder]`).
 pub(crate) const BASE_ENCODER: &str = "configs/encoders/sim-mim.toml";
 /// Demonstrations per task the base trains on: 600 (67,394 frames) act where 100 do not
@@ -32,12 +38,16 @@ pub(crate) const BASE_EPISODES_PER_TASK: usize = 600;
 struct Options {
     run_dir: PathBuf,
     install: bool,
+    continue_from: Option<PathBuf>,
+    install_from: Option<PathBuf>,
 }
 
 fn parse(args: &[String]) -> Result<Options> {
     let mut o = Options {
         run_dir: root().join("runs/base"),
         install: false,
+        continue_from: None,
+        install_from: None,
     };
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -46,7 +56,29 @@ fn parse(args: &[String]) -> Result<Options> {
                 o.run_dir = PathBuf::from(it.next().context("--run-dir needs a folder")?);
             }
             "--install" => o.install = true,
-            other => bail!("unknown option '{other}' (expected --run-dir DIR, --install)"),
+            "--continue-from" => {
+                let file = PathBuf::from(
+                    it.next()
+                        .context("--continue-from needs a policy file (a first phase)")?,
+                );
+                if !file.is_file() {
+                    bail!("--continue-from {}: no such policy file", file.display());
+                }
+                o.continue_from = Some(file);
+            }
+            "--install-from" => {
+                let file = PathBuf::from(
+                    it.next()
+                        .context("--install-from needs a policy file (a finished base)")?,
+                );
+                if !file.is_file() {
+                    bail!("--install-from {}: no such policy file", file.display());
+                }
+                o.install_from = Some(file);
+            }
+            other => bail!(
+                "unknown option '{other}' (expected --run-dir DIR, --install, --continue-from FILE, --install-from FILE)"
+            ),
         }
     }
     Ok(o)
@@ -54,21 +86,57 @@ fn parse(args: &[String]) -> Result<Options> {
 
 pub fn run(args: &[String]) -> Result<()> {
     let o = parse(args)?;
+    if let Some(file) = &o.install_from {
+        // A base trained by these phases elsewhere (another machine, a manual run): install
+        // it without training, recording the first phase it continued when it does not.
+        let to = root().join(SHIPPED_BASE);
+        let sha = install(
+            file,
+            &to,
+            &root().join("configs/encoders/sim-mim"),
+            o.continue_from.as_deref(),
+        )?;
+        eprintln!(
+            "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
+            to.display()
+        );
+        return Ok(());
+    }
     std::fs::create_dir_all(&o.run_dir)?;
     phase("build oflow (release)", || {
         run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
     })?;
     let oflow = oflow_bin("release");
     let mut progress = Progress::new(&o.run_dir)?;
+    let first = match &o.continue_from {
+        Some(file) => {
+            // The file may be the installed base that --install replaces: continue a copy.
+            let copy = o.run_dir.join("first-phase.safetensors");
+            let bytes =
+                std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+            match std::fs::read(&copy) {
+                Ok(kept) if kept != bytes => bail!(
+                    "{} continues another first phase than {}: pass another --run-dir",
+                    o.run_dir.display(),
+                    file.display()
+                ),
+                Ok(_) => {}
+                Err(_) => oflow_core::artifact::write_atomic(&copy, &bytes)?,
+            }
+            Some(copy)
+        }
+        None => None,
+    };
     let policy = train(
         &oflow,
         &o.run_dir,
         &root().join(BASE_ENCODER),
+        first.as_deref(),
         &mut progress,
     )?;
     if o.install {
         let to = root().join(SHIPPED_BASE);
-        let sha = install(&policy, &to, &root().join("configs/encoders/sim-mim"))?;
+        let sha = install(&policy, &to, &root().join("configs/encoders/sim-mim"), None)?;
         eprintln!(
             "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
             to.display()
@@ -78,22 +146,56 @@ pub fn run(args: &[String]) -> Result<()> {
 }
 
 /// Collect, encode and train the base in `dir` with the encoder file `encoder` (an
-/// `[encoder]` table); returns the policy file. Each phase is skipped when `progress` says an
-/// earlier invocation finished it, and the training resumes from its last checkpoint.
+/// `[encoder]` table); returns the policy file. With `first`, that policy stands for the first
+/// phase, which is not trained. Each phase is skipped when `progress` says an earlier
+/// invocation finished it, and a training resumes from its last checkpoint.
 pub(crate) fn train(
     oflow: &Path,
     dir: &Path,
     encoder: &Path,
+    first: Option<&Path>,
     progress: &mut Progress,
 ) -> Result<PathBuf> {
     let mut cmd = prepare(oflow, dir, encoder, progress)?;
-    progress.step("base: train the plain policy", || run_cmd(&mut cmd))?;
+    let first = match first {
+        Some(file) => file.to_path_buf(),
+        None => {
+            progress.step("base: train the plain policy", || run_cmd(&mut cmd))?;
+            first_phase_file(dir)
+        }
+    };
+    let mut cmd = continue_cmd(oflow, dir, &first);
+    progress.step("base: continue the plain policy", || run_cmd(&mut cmd))?;
     Ok(policy_file(dir))
 }
 
-/// The base's policy file in the run folder `dir`.
-pub(crate) fn policy_file(dir: &Path) -> PathBuf {
+/// The first phase's policy file in the run folder `dir`.
+pub(crate) fn first_phase_file(dir: &Path) -> PathBuf {
     dir.join("policy").join("policy.safetensors")
+}
+
+/// The base's policy file (the second phase's) in the run folder `dir`.
+pub(crate) fn policy_file(dir: &Path) -> PathBuf {
+    dir.join("continue").join("policy.safetensors")
+}
+
+/// The `oflow train-policy` command of the second phase in `dir` (collected and encoded by
+/// [`prepare`]), from the policy `first`; it resumes a checkpoint left in `dir`.
+pub(crate) fn continue_cmd(oflow: &Path, dir: &Path, first: &Path) -> Command {
+    let run = dir.join("continue");
+    let mut cmd = plain_base_cmd(
+        oflow,
+        &root().join(BASE_CONTINUE_CONFIG),
+        &dir.join("encoder.toml"),
+        &dir.join("data"),
+        &dir.join("latents"),
+        &run,
+    );
+    cmd.arg("--init").arg(first);
+    if run.join("trainer_state.json").exists() {
+        cmd.arg("--resume");
+    }
+    cmd
 }
 
 /// Collect and encode the base's demonstrations in `dir` (phases of `progress`) and return
@@ -148,8 +250,23 @@ pub(crate) fn prepare(
 /// Copy the policy `from` to `to`, with its recorded config's encoder folder replaced by
 /// `encoder_dir` relative to `to`'s folder and its dataset paths relative to the workspace,
 /// so the file names no folder of the machine that trained it. The tensors are the same
-/// bytes. Returns the SHA-256 of the written file.
-pub(crate) fn install(from: &Path, to: &Path, encoder_dir: &Path) -> Result<String> {
+/// bytes. With `first`, the policy `from` continued (`--init`): recorded as its
+/// `oflow.init_sha256` and `oflow.init_steps` when the file does not say, refused when it
+/// names another. Returns the SHA-256 of the written file.
+pub(crate) fn install(
+    from: &Path,
+    to: &Path,
+    encoder_dir: &Path,
+    first: Option<&Path>,
+) -> Result<String> {
+    let provenance = match first {
+        Some(first) => Some((
+            oflow_core::artifact::sha256_file(first)
+                .with_context(|| format!("reading {}", first.display()))?,
+            trained_steps(first)?,
+        )),
+        None => None,
+    };
     let bytes = std::fs::read(from).with_context(|| format!("reading {}", from.display()))?;
     let (mut header, data) = split(&bytes, from)?;
     let metadata = header
@@ -193,6 +310,20 @@ pub(crate) fn install(from: &Path, to: &Path, encoder_dir: &Path) -> Result<Stri
         "oflow.config".into(),
         Value::String(serde_json::to_string(&config)?),
     );
+    if let Some((sha, steps)) = provenance {
+        match metadata.get("oflow.init_sha256").and_then(Value::as_str) {
+            Some(recorded) if recorded != sha => bail!(
+                "{}: it continued the policy of sha256 {recorded}, not {} (sha256 {sha})",
+                from.display(),
+                first.expect("provenance comes from first").display()
+            ),
+            Some(_) => {}
+            None => {
+                metadata.insert("oflow.init_sha256".into(), Value::String(sha));
+                metadata.insert("oflow.init_steps".into(), Value::String(steps.to_string()));
+            }
+        }
+    }
     let mut head = serde_json::to_vec(&header)?;
     // The data section stays 8-byte aligned, as safetensors writers keep it.
     while head.len() % 8 != 0 {
@@ -225,14 +356,23 @@ fn split<'a>(bytes: &'a [u8], path: &Path) -> Result<(Value, &'a [u8])> {
     Ok((header, &bytes[8 + len..]))
 }
 
-/// The `oflow.step` a policy file records (the steps its weights were trained for).
+/// The steps a policy file's weights were trained for in all: its run's `oflow.step` plus the
+/// `oflow.init_steps` of the policy that run started from (`--init`), if any.
 pub(crate) fn trained_steps(path: &Path) -> Result<u64> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (header, _) = split(&bytes, path)?;
-    header["__metadata__"]["oflow.step"]
-        .as_str()
-        .and_then(|s| s.parse().ok())
-        .with_context(|| format!("{}: no oflow.step metadata", path.display()))
+    let read = |key: &str| {
+        header["__metadata__"][key]
+            .as_str()
+            .map(|s| {
+                s.parse::<u64>()
+                    .with_context(|| format!("{}: {key} = {s:?} is not a count", path.display()))
+            })
+            .transpose()
+    };
+    let own = read("oflow.step")?
+        .with_context(|| format!("{}: no oflow.step metadata", path.display()))?;
+    Ok(own + read("oflow.init_steps")?.unwrap_or(0))
 }
 
 /// `target` relative to the folder `from` (both made absolute against the workspace).
@@ -294,7 +434,7 @@ mod tests {
             "policy": {"encoder": {"kind": "dinov2", "weights": root().join("configs/encoders/sim-mim")}},
         });
         let header = serde_json::json!({
-            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "7"},
+            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "7", "oflow.init_steps": "40"},
             "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
         });
         let head = serde_json::to_vec(&header).unwrap();
@@ -304,7 +444,7 @@ mod tests {
         let from = tmp.join("policy.safetensors");
         std::fs::write(&from, &file).unwrap();
         let to = tmp.join("policies/base.safetensors");
-        let sha = install(&from, &to, &tmp.join("enc")).unwrap();
+        let sha = install(&from, &to, &tmp.join("enc"), None).unwrap();
         let written = std::fs::read(&to).unwrap();
         assert_eq!(sha, oflow_core::artifact::sha256_bytes(&written));
         let (h, data) = split(&written, &to).unwrap();
@@ -315,18 +455,47 @@ mod tests {
             "the data stays aligned"
         );
         assert_eq!(h["w"], header["w"]);
-        assert_eq!(trained_steps(&to).unwrap(), 7);
+        assert_eq!(
+            trained_steps(&to).unwrap(),
+            47,
+            "its own steps and its init's"
+        );
         let c: Value =
             serde_json::from_str(h["__metadata__"]["oflow.config"].as_str().unwrap()).unwrap();
         assert_eq!(c["policy"]["encoder"]["weights"], "../enc");
         assert_eq!(c["data"]["dataset"], "runs/base/data");
         assert_eq!(c["data"]["cache"], "latents");
+        // A continued policy that does not say what it continued gets the first phase's
+        // provenance; one that names another first phase is refused.
+        let header = serde_json::json!({
+            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "5"},
+            "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
+        });
+        let head = serde_json::to_vec(&header).unwrap();
+        let mut second = (head.len() as u64).to_le_bytes().to_vec();
+        second.extend_from_slice(&head);
+        second.extend_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8]);
+        let second_file = tmp.join("second.safetensors");
+        std::fs::write(&second_file, &second).unwrap();
+        let continued = tmp.join("policies/continued.safetensors");
+        install(&second_file, &continued, &tmp.join("enc"), Some(&to)).unwrap();
+        assert_eq!(trained_steps(&continued).unwrap(), 5 + 47);
+        let err = install(
+            &continued,
+            &tmp.join("again.safetensors"),
+            &tmp,
+            Some(&from),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("continued the policy of sha256"), "{err}");
         // Not a safetensors file: an error naming it, nothing written.
         std::fs::write(tmp.join("bad.safetensors"), b"xx").unwrap();
         let err = install(
             &tmp.join("bad.safetensors"),
             &tmp.join("out.safetensors"),
             &tmp,
+            None,
         )
         .unwrap_err()
         .to_string();

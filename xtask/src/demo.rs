@@ -423,6 +423,15 @@ pub fn run(args: &[String]) -> Result<()> {
         };
         run_parallel(vec![(fs, None, logs.join("train-foresight.log")), beside])
     })?;
+    if o.retrain_base {
+        progress.step("base: continue the plain policy", || {
+            run_cmd(&mut base::continue_cmd(
+                &oflow,
+                &base_dir,
+                &base::first_phase_file(&base_dir),
+            ))
+        })?;
+    }
     progress.step("stage II: fine-tune every variant", || {
         // The two that precompute foresight prototypes for every frame (the long ones) first.
         let mut jobs: Vec<_> = ["oflow", "no-oa", "no-foresight"]
@@ -577,22 +586,37 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path, base_file: &Path) -> Result<
     )?;
     // Loss curves of every stage-II run.
     let mut series = Vec::new();
-    // The base's own curve when this run trained it; a shipped base brings no metrics.
+    // The base's own curves when this run trained it (each phase from where the last ended);
+    // a shipped base brings no metrics.
     let mut runs = Vec::new();
-    let base_run = dir.join("base/policy");
-    if base_run.join("metrics.jsonl").exists() {
-        runs.push(("base (plain)".to_string(), base_run.clone()));
-    }
     let base_steps = base::trained_steps(base_file)? as f64;
-    runs.extend(
-        VARIANTS
-            .iter()
-            .map(|v| (format!("fine-tune {v}"), dir.join("variants").join(v))),
-    );
-    for (i, (name, run)) in runs.iter().enumerate() {
+    let first_phase = base::first_phase_file(&dir.join("base"));
+    let first_run = first_phase.parent().expect("a run folder").to_path_buf();
+    if first_run.join("metrics.jsonl").exists() {
+        runs.push(("base (plain)".to_string(), first_run, 0.0));
+        if let Some(second_run) = base_file
+            .parent()
+            .filter(|r| r.join("metrics.jsonl").exists())
+        {
+            let offset = base::trained_steps(&first_phase)? as f64;
+            runs.push((
+                "base, second phase".to_string(),
+                second_run.to_path_buf(),
+                offset,
+            ));
+        }
+    }
+    runs.extend(VARIANTS.iter().map(|v| {
+        (
+            format!("fine-tune {v}"),
+            dir.join("variants").join(v),
+            base_steps,
+        )
+    }));
+    for (i, (name, run, offset)) in runs.iter().enumerate() {
         let text = std::fs::read_to_string(run.join("metrics.jsonl"))?;
         let mut ema: Option<f64> = None;
-        let offset = if *run == base_run { 0.0 } else { base_steps };
+        let offset = *offset;
         let points = text
             .lines()
             .filter_map(|l| serde_json::from_str::<Value>(l).ok())
@@ -1061,8 +1085,8 @@ fn report(
          width 128 (`configs/demo-policy.toml`). Every variant is fine-tuned for the same \
          number of steps ({FINETUNE_STEPS}, lr {FINETUNE_LR}) from one `plain` base, the \
          stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
-         {base_steps} steps on {BASE_EPISODES_PER_TASK} demonstrations per task \
-         (`configs/base-policy.toml`). The fine-tuned `plain` is the control for the extra \
+         {base_steps} steps in all on {BASE_EPISODES_PER_TASK} demonstrations per task \
+         (`configs/base-policy.toml`, then `configs/base-policy-continue.toml`). The fine-tuned `plain` is the control for the extra \
          training. Closed loop runs the deterministic sampler (`--noise-scale \
          {EVAL_NOISE_SCALE}`), chosen on the validation seeds, and executes 8 actions of \
          each 16-step chunk.\n\n",
@@ -1552,7 +1576,7 @@ mod tests {
             "| no-foresight | 10 / 0 | 0.002 |",
             "| reach | goal | 0.25 | 0.50 |",
             "`plain` ≥ 80 % mean",
-            "trained for 123 steps on 600 demonstrations per task",
+            "trained for 123 steps in all on 600 demonstrations per task",
             "in 1.3 min",
         ] {
             assert!(md.contains(needle), "{needle:?} missing from:\n{md}");

@@ -51,7 +51,7 @@ fn run() -> Result<()> {
                  demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-base] [--retrain-encoder]  the main job: data, stage I, every variant fine-tuned from the shipped plain base, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-base: the base trained afresh; --retrain-encoder: stage 0 afresh instead of the shipped encoder, and with it the base)\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
                  metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
-                 train-base [--run-dir DIR] [--install]  the plain base the demo fine-tunes from: 600 demonstrations per task, configs/base-policy.toml (--install: write it to configs/policies/ and print its SHA-256)\n  \
+                 train-base [--run-dir DIR] [--continue-from FILE] [--install]  the plain base the demo fine-tunes from: 600 demonstrations per task, configs/base-policy.toml then configs/base-policy-continue.toml (--continue-from: skip the first phase and continue FILE; --install: write it to configs/policies/ and print its SHA-256)\n  \
                  train-encoder --config FILE [--dataset DIR] [--run-dir DIR] [--resume]  stage 0: a DINOv2-architecture encoder by masked-image modelling on the frames\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \
                  train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--resume]  stage II"

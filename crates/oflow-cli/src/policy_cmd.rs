@@ -560,11 +560,19 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                         break;
                     }
                     envs[i].step([action[0], action[1], action[2]])?;
-                    if let Some(r) = recent.get_mut(i) {
-                        r.push(envs[i].render());
-                    }
-                    if let Some(f) = frames.get_mut(i) {
-                        f.push(envs[i].render());
+                    // One render per step, shared by the history ring and the GIF.
+                    let (ring, gif) = (recent.get_mut(i), frames.get_mut(i));
+                    if ring.is_some() || gif.is_some() {
+                        let image = envs[i].render();
+                        match (ring, gif) {
+                            (Some(r), Some(f)) => {
+                                f.push(image.clone());
+                                r.push(image);
+                            }
+                            (Some(r), None) => r.push(image),
+                            (None, Some(f)) => f.push(image),
+                            (None, None) => {}
+                        }
                     }
                 }
                 if envs[i].done() {

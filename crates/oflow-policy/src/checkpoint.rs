@@ -38,8 +38,14 @@ pub const KEY_ENCODER: &str = "oflow.encoder";
 pub const KEY_ENCODER_DIGEST: &str = "oflow.encoder_digest";
 /// SHA-256 of the stage-I checkpoint file.
 pub const KEY_FORESIGHT_SHA256: &str = "oflow.foresight_sha256";
-/// Optimizer steps.
+/// Optimizer steps of the run that wrote the file.
 pub const KEY_STEP: &str = "oflow.step";
+/// For a run started from another policy (`--init`): that file's SHA-256.
+pub const KEY_INIT_SHA256: &str = "oflow.init_sha256";
+/// For a run started from another policy: the steps that policy had been trained for in all
+/// (its own [`KEY_STEP`] plus its own `oflow.init_steps`), so `oflow.step` + this is the
+/// policy's whole training.
+pub const KEY_INIT_STEPS: &str = "oflow.init_steps";
 
 /// The trained tensors of a policy, as one module tree (the file's key tree).
 #[derive(Module, Debug)]

@@ -831,6 +831,7 @@ pub fn train_policy(
         )));
     }
     let spec = resolve_spec(&config.policy, frozen, data)?;
+    check_instruction_words(data, &spec.vl)?;
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let mut full = match resolved_config {
         serde_json::Value::Object(map) => map,
@@ -869,6 +870,20 @@ pub fn train_policy(
             checkpoint::KEY_FORESIGHT_SHA256.to_string(),
             sha.to_string(),
         );
+    }
+    if let Some(init) = &options.init {
+        // Provenance of a continued policy: what it started from, and that file's training.
+        let header = checkpoint::read_header(init)?;
+        let steps = |key: &str| -> u64 {
+            header
+                .metadata
+                .get(key)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        };
+        let prior = steps(checkpoint::KEY_STEP) + steps(checkpoint::KEY_INIT_STEPS);
+        metadata.insert(checkpoint::KEY_INIT_SHA256.into(), sha256_file(init)?);
+        metadata.insert(checkpoint::KEY_INIT_STEPS.into(), prior.to_string());
     }
     let objects = frozen
         .foresight
@@ -1050,6 +1065,29 @@ pub fn train_policy(
     })
 }
 
+/// The stand-in reads an instruction's first `max_words` words and drops the rest, so an
+/// instruction of the training data longer than that would be learned without its tail (in
+/// `conveyor-pick`'s 14 words, the zone's color is the 13th).
+fn check_instruction_words(data: &PolicyData, vl: &StandInConfig) -> Result<(), TrainError> {
+    let longest = data
+        .instructions
+        .iter()
+        .map(|text| (oflow_vl::words(text), text))
+        .max_by_key(|(words, _)| words.len());
+    match longest {
+        Some((words, text)) if words.len() > vl.max_words => Err(TrainError::Config(format!(
+            "[policy] vl.max_words = {}, but the instruction \"{text}\" of the dataset '{}' has {} words: \
+             the stand-in would never read \"{}\"; set vl.max_words to at least {}",
+            vl.max_words,
+            data.cache.manifest().dataset.name,
+            words.len(),
+            words[vl.max_words..].join(" "),
+            words.len()
+        ))),
+        _ => Ok(()),
+    }
+}
+
 /// `--init` must come from a policy for the same robot and encoder; one that attended to
 /// object tokens must also have been trained with the same foresight checkpoint.
 fn check_init(
@@ -1081,9 +1119,16 @@ fn check_init(
             read(&spec.state_indices)
         )));
     }
-    if init.vl != spec.vl || init.observation != spec.observation {
+    // A longer word window only adds word tokens: every word the base read, it reads in the
+    // same slot with the same frozen embedding, and no weight depends on the window.
+    let same_vl = StandInConfig {
+        max_words: spec.vl.max_words,
+        ..init.vl.clone()
+    } == spec.vl
+        && spec.vl.max_words >= init.vl.max_words;
+    if !same_vl || init.observation != spec.observation {
         return Err(TrainError::Config(format!(
-            "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match)",
+            "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match; only vl.max_words may grow)",
             path.display(),
             init.observation.name(),
             init.vl,

@@ -469,7 +469,22 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     other_vl.policy.vl.position_dim = 4;
     let mut zero_branch_lr = config(Variant::Oflow, 3);
     zero_branch_lr.train.branch_lr = Some(0.0);
+    // A word window shorter than the data's instructions ("push the red square", 4 words)
+    // would drop their tail unseen; as an init check it comes first.
+    let mut short_words = config(Variant::Plain, 3);
+    short_words.policy.vl.max_words = 2;
     for (run, cfg, needles) in [
+        (
+            "short-words",
+            &short_words,
+            &[
+                "vl.max_words = 2",
+                "\"push the red square\"",
+                "has 4 words",
+                "never read \"red square\"",
+                "at least 4",
+            ][..],
+        ),
         (
             "zero-branch-lr",
             &zero_branch_lr,
@@ -500,6 +515,58 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         .to_string();
         assert!(needles.iter().all(|n| err.contains(n)), "{run}: {err}");
     }
+    // A longer word window only adds word slots: the base's weights start it unchanged.
+    let mut more_words = config(Variant::Plain, 3);
+    more_words.policy.vl.max_words = 6;
+    train(
+        tmp.path(),
+        0,
+        &more_words,
+        "more-words",
+        PolicyRunOptions {
+            init: Some(plain_file.clone()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    // The continued policy names what it started from and counts its steps.
+    let meta = |file: &Path| checkpoint::read_header(file).unwrap().metadata;
+    let (base_meta, more_meta) = (
+        meta(&plain_file),
+        meta(&tmp.path().join("more-words").join(POLICY_FILE)),
+    );
+    assert_eq!(
+        more_meta.get(checkpoint::KEY_INIT_STEPS),
+        base_meta.get(checkpoint::KEY_STEP)
+    );
+    assert_eq!(
+        more_meta
+            .get(checkpoint::KEY_INIT_SHA256)
+            .map(String::as_str),
+        Some(
+            oflow_core::artifact::sha256_file(&plain_file)
+                .unwrap()
+                .as_str()
+        )
+    );
+    assert_eq!(base_meta.get(checkpoint::KEY_INIT_STEPS), None);
+    // It may not shrink: the base learned to read the words beyond the shorter window.
+    let err = train(
+        tmp.path(),
+        0,
+        &config(Variant::Plain, 3),
+        "fewer-words",
+        PolicyRunOptions {
+            init: Some(tmp.path().join("more-words").join(POLICY_FILE)),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("--init") && err.contains("only vl.max_words may grow"),
+        "{err}"
+    );
     // A policy trained with another foresight checkpoint is refused as an init.
     let err = train(
         tmp.path(),

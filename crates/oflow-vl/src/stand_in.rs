@@ -28,7 +28,9 @@ pub struct StandInConfig {
     /// Image tokens per side after average pooling (default 4: 16 image tokens).
     #[serde(default = "d_pool")]
     pub pool: usize,
-    /// Word tokens per instruction (longer ones are cut, shorter ones masked; default 16).
+    /// Word tokens per instruction (default 16). Shorter instructions are masked; longer ones
+    /// are cut, so an instruction's words past this window are never read (the stage-II trainer
+    /// refuses data whose instructions do not fit).
     #[serde(default = "d_max_words")]
     pub max_words: usize,
     /// Hash buckets of the word table (default 4096).

@@ -57,24 +57,10 @@ fn parse(args: &[String]) -> Result<Options> {
             }
             "--install" => o.install = true,
             "--continue-from" => {
-                let file = PathBuf::from(
-                    it.next()
-                        .context("--continue-from needs a policy file (a first phase)")?,
-                );
-                if !file.is_file() {
-                    bail!("--continue-from {}: no such policy file", file.display());
-                }
-                o.continue_from = Some(file);
+                o.continue_from = Some(policy_file_arg(it.next(), a, "a first phase")?);
             }
             "--install-from" => {
-                let file = PathBuf::from(
-                    it.next()
-                        .context("--install-from needs a policy file (a finished base)")?,
-                );
-                if !file.is_file() {
-                    bail!("--install-from {}: no such policy file", file.display());
-                }
-                o.install_from = Some(file);
+                o.install_from = Some(policy_file_arg(it.next(), a, "a finished base")?);
             }
             other => bail!(
                 "unknown option '{other}' (expected --run-dir DIR, --install, --continue-from FILE, --install-from FILE)"
@@ -84,23 +70,33 @@ fn parse(args: &[String]) -> Result<Options> {
     Ok(o)
 }
 
+/// The existing policy file that follows `flag` on the command line.
+fn policy_file_arg(value: Option<&String>, flag: &str, what: &str) -> Result<PathBuf> {
+    let file =
+        PathBuf::from(value.with_context(|| format!("{flag} needs a policy file ({what})"))?);
+    if !file.is_file() {
+        bail!("{flag} {}: no such policy file", file.display());
+    }
+    Ok(file)
+}
+
+/// Install `from` as [`SHIPPED_BASE`] (see [`install`]) and say what to update.
+fn install_shipped(from: &Path, first: Option<&Path>) -> Result<()> {
+    let to = root().join(SHIPPED_BASE);
+    let sha = install(from, &to, &root().join("configs/encoders/sim-mim"), first)?;
+    eprintln!(
+        "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
+        to.display()
+    );
+    Ok(())
+}
+
 pub fn run(args: &[String]) -> Result<()> {
     let o = parse(args)?;
     if let Some(file) = &o.install_from {
         // A base trained by these phases elsewhere (another machine, a manual run): install
         // it without training, recording the first phase it continued when it does not.
-        let to = root().join(SHIPPED_BASE);
-        let sha = install(
-            file,
-            &to,
-            &root().join("configs/encoders/sim-mim"),
-            o.continue_from.as_deref(),
-        )?;
-        eprintln!(
-            "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
-            to.display()
-        );
-        return Ok(());
+        return install_shipped(file, o.continue_from.as_deref());
     }
     std::fs::create_dir_all(&o.run_dir)?;
     phase("build oflow (release)", || {
@@ -135,12 +131,7 @@ pub fn run(args: &[String]) -> Result<()> {
         &mut progress,
     )?;
     if o.install {
-        let to = root().join(SHIPPED_BASE);
-        let sha = install(&policy, &to, &root().join("configs/encoders/sim-mim"), None)?;
-        eprintln!(
-            "installed {} (sha256 {sha}): update docs/POLICY.md and tests/tests/configs.rs",
-            to.display()
-        );
+        install_shipped(&policy, None)?;
     }
     Ok(())
 }

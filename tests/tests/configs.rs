@@ -189,7 +189,7 @@ fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
 /// The SHA-256 of `configs/policies/sim-plain-base.safetensors`, also stated in docs/POLICY.md.
 /// Retraining the base (`cargo xtask train-base --install`) changes both.
 const SHIPPED_BASE_SHA256: &str =
-    "2860e126dd544852900251888800ac3d7eb2ca607f6320cef252958555916c1d";
+    "abe48bfc47bedfb655b05733d05f8a4fcac1d3e87806c61f074a47e19dd721c8";
 
 #[test]
 fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
@@ -201,22 +201,36 @@ fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
         "docs/POLICY.md",
         "`cargo xtask train-base --install`",
     );
-    // The demo fine-tunes it with demo-policy.toml: the inputs it learned must be the same.
-    let base: toml::Value = section("base-policy.toml", "policy");
+    // The demo fine-tunes it with demo-policy.toml: the inputs it learned in its last phases
+    // must be the same; its first two phases read the same inputs without the word slot code.
     let demo: toml::Value = section("demo-policy.toml", "policy");
-    let second: toml::Value = section("base-policy-continue.toml", "policy");
-    assert_eq!(
-        base, demo,
-        "configs/base-policy.toml and configs/demo-policy.toml: [policy] differs"
-    );
-    assert_eq!(
-        base, second,
-        "configs/base-policy.toml and configs/base-policy-continue.toml: [policy] differs"
-    );
+    for file in ["base-policy-words.toml", "base-policy-words-anneal.toml"] {
+        let phase: toml::Value = section(file, "policy");
+        assert_eq!(
+            phase, demo,
+            "configs/{file} and configs/demo-policy.toml: [policy] differs"
+        );
+    }
+    let mut without_code = demo.clone();
+    let code = without_code["vl"]
+        .as_table_mut()
+        .unwrap()
+        .remove("word_position_dim");
+    assert_eq!(code.and_then(|c| c.as_integer()), Some(16));
+    for file in ["base-policy.toml", "base-policy-continue.toml"] {
+        let phase: toml::Value = section(file, "policy");
+        assert_eq!(
+            phase, without_code,
+            "configs/{file} and configs/demo-policy.toml: [policy] differs in more than vl.word_position_dim"
+        );
+    }
     // Its encoder path is relative to the file, so it loads from any checkout and current
     // folder; loading rebuilds that encoder and checks it is the one the base was trained on.
     let policy = Policy::load(&file, &LoadOptions::default(), &Device::flex()).unwrap();
     assert_eq!(policy.spec().variant, Variant::Plain);
+    // The stage-0 encoder takes pixels as they are (no resize, no crop): a server must ask
+    // clients for the training size, not DINOv2's 224 crop.
+    assert_eq!(policy.image_size(), Some([112, 112]));
     let shipped_encoder =
         oflow_encoder::EncoderSpec::from_file(&root.join("configs/encoders/sim-mim.toml")).unwrap();
     let mut demo_encoder: oflow_encoder::EncoderSpec = section("demo.toml", "encoder");

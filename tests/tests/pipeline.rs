@@ -164,16 +164,21 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     assert_eq!(still["noise_scale"], 0.0);
     let again = eval(&policy, "reach", "2", &["--noise-scale", "0"]);
     assert_eq!(still["tasks"], again["tasks"]);
-    let e = failure(&[
-        "eval",
-        "--policy",
-        s(&policy),
-        "--task",
-        "reach",
-        "--episodes",
-        "1",
-        "--noise-scale=-1",
-    ]);
+    // One evaluation episode with `extra` arguments, which must be refused.
+    let refused = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--policy",
+            s(&policy),
+            "--task",
+            "reach",
+            "--episodes",
+            "1",
+        ];
+        args.extend_from_slice(extra);
+        failure(&args)
+    };
+    let e = refused(&["--noise-scale=-1"]);
     assert!(e.contains("noise scale -1"), "{e}");
     for task in ["reach", "conveyor-pick"] {
         let t = &report["tasks"][task];
@@ -207,6 +212,18 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
         &["--exec-horizon", "4"],
     );
     assert_eq!(report["tasks"], again["tasks"]);
+    // Temporal ensembling that weights the newest chunk alone executes what the plain rule
+    // does; a coefficient that is not a number is refused by name.
+    let newest = eval(
+        &policy,
+        "reach,conveyor-pick",
+        "2",
+        &["--exec-horizon", "4", "--ensemble=-200"],
+    );
+    assert_eq!(newest["ensemble"], -200.0);
+    assert_eq!(report["tasks"], newest["tasks"]);
+    let e = refused(&["--ensemble", "NaN"]);
+    assert!(e.contains("--ensemble NaN"), "{e}");
     // Per-episode seeds and outcomes, for paired comparisons of variants.
     let reach = &report["tasks"]["reach"];
     assert_eq!(reach["seeds"], serde_json::json!([10000, 10001]));

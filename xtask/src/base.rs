@@ -5,10 +5,11 @@
 //! It runs what a person could type: `oflow sim collect` ([`BASE_EPISODES_PER_TASK`] expert
 //! demonstrations of every task, seed 0), `oflow encode-dataset` with the shipped encoder,
 //! `oflow train-policy --variant plain --config configs/base-policy.toml` (the first phase, in
-//! `policy/`), then the same with `configs/base-policy-continue.toml` and `--init` the first
-//! phase's result (the second, in `continue/`), resuming whatever an interrupted run left.
+//! `policy/`), then the continuations of [`BASE_CONTINUATIONS`], each the same command with its
+//! config and `--init` the previous phase's result (`continue/`: all 16 words; `words/` and
+//! `words-anneal/`: the word slot code), resuming whatever an interrupted run left.
 //! `--continue-from FILE` skips the first phase and continues FILE instead: the shipped base
-//! is the second phase run on the earlier shipped base, whose first phase read 12 words of
+//! is the continuations run on the earlier shipped base, whose first phase read 12 words of
 //! each instruction (docs/POLICY.md). `--install` then writes the result to [`SHIPPED_BASE`] with the
 //! paths in its recorded config made portable (the encoder folder relative to the installed
 //! file, the dataset relative to the workspace), and prints its SHA-256 for docs/POLICY.md and
@@ -27,8 +28,13 @@ use crate::{cargo, oflow_bin, phase, root, run_cmd};
 pub(crate) const SHIPPED_BASE: &str = "configs/policies/sim-plain-base.safetensors";
 /// The base's first stage-II phase, from scratch.
 pub(crate) const BASE_CONFIG: &str = "configs/base-policy.toml";
-/// The base's second phase, from the first phase's policy (`--init`).
-pub(crate) const BASE_CONTINUE_CONFIG: &str = "configs/base-policy-continue.toml";
+/// The phases after the first, in order, each from the previous one's policy (`--init`):
+/// its config and its run folder under the base's folder.
+pub(crate) const BASE_CONTINUATIONS: [(&str, &str); 3] = [
+    ("configs/base-policy-continue.toml", "continue"),
+    ("configs/base-policy-words.toml", "words"),
+    ("configs/base-policy-words-anneal.toml", "words-anneal"),
+];
 /// The encoder the shipped base reads (configs/demo.toml's `[encoder]`).
 pub(crate) const BASE_ENCODER: &str = "configs/encoders/sim-mim.toml";
 /// Demonstrations per task the base trains on: 600 (67,394 frames) act where 100 do not
@@ -155,9 +161,32 @@ pub(crate) fn train(
             first_phase_file(dir)
         }
     };
-    let mut cmd = continue_cmd(oflow, dir, &first);
-    progress.step("base: continue the plain policy", || run_cmd(&mut cmd))?;
+    continue_all(oflow, dir, &first, progress)?;
     Ok(policy_file(dir))
+}
+
+/// Run every phase of [`BASE_CONTINUATIONS`] in `dir` (collected and encoded by [`prepare`]),
+/// the first from the policy `first`; each is skipped when `progress` says it finished, and
+/// resumes a checkpoint it left.
+pub(crate) fn continue_all(
+    oflow: &Path,
+    dir: &Path,
+    first: &Path,
+    progress: &mut Progress,
+) -> Result<()> {
+    let mut init = first.to_path_buf();
+    for (i, (config, run)) in BASE_CONTINUATIONS.iter().enumerate() {
+        // The first keeps its name from when it was the only one: a progress file of that
+        // time still skips it.
+        let name = match i {
+            0 => "base: continue the plain policy".to_string(),
+            _ => format!("base: continue the plain policy ({run})"),
+        };
+        let mut cmd = continue_cmd(oflow, dir, config, run, &init);
+        progress.step(&name, || run_cmd(&mut cmd))?;
+        init = phase_file(dir, run);
+    }
+    Ok(())
 }
 
 /// The first phase's policy file in the run folder `dir`.
@@ -165,24 +194,29 @@ pub(crate) fn first_phase_file(dir: &Path) -> PathBuf {
     dir.join("policy").join("policy.safetensors")
 }
 
-/// The base's policy file (the second phase's) in the run folder `dir`.
-pub(crate) fn policy_file(dir: &Path) -> PathBuf {
-    dir.join("continue").join("policy.safetensors")
+/// The policy file of the continuation phase whose run folder is `run`, in `dir`.
+pub(crate) fn phase_file(dir: &Path, run: &str) -> PathBuf {
+    dir.join(run).join("policy.safetensors")
 }
 
-/// The `oflow train-policy` command of the second phase in `dir` (collected and encoded by
-/// [`prepare`]), from the policy `first`; it resumes a checkpoint left in `dir`.
-pub(crate) fn continue_cmd(oflow: &Path, dir: &Path, first: &Path) -> Command {
-    let run = dir.join("continue");
+/// The base's policy file (the last phase's) in the run folder `dir`.
+pub(crate) fn policy_file(dir: &Path) -> PathBuf {
+    phase_file(dir, BASE_CONTINUATIONS[BASE_CONTINUATIONS.len() - 1].1)
+}
+
+/// The `oflow train-policy` command of the continuation with `config` in `dir/run`, from the
+/// policy `init`; it resumes a checkpoint left there.
+fn continue_cmd(oflow: &Path, dir: &Path, config: &str, run: &str, init: &Path) -> Command {
+    let run = dir.join(run);
     let mut cmd = plain_base_cmd(
         oflow,
-        &root().join(BASE_CONTINUE_CONFIG),
+        &root().join(config),
         &dir.join("encoder.toml"),
         &dir.join("data"),
         &dir.join("latents"),
         &run,
     );
-    cmd.arg("--init").arg(first);
+    cmd.arg("--init").arg(init);
     if run.join("trainer_state.json").exists() {
         cmd.arg("--resume");
     }

@@ -1,7 +1,9 @@
-//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|all> [ARGS]`:
-//! release-build benchmarks (ARGS go to the bench binary: `bench server POLICY`). Each is a `harness = false`
-//! bench target that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the
-//! machine it ran on.
+//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|soak|all> [ARGS]`:
+//! release-build benchmarks (ARGS go to the bench binary: `bench server POLICY`,
+//! `bench soak POLICY [--minutes N] [--clients N]`). Each is a `harness = false` bench target
+//! that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the machine it ran on.
+//! `soak` drives the release `oflow serve` as a process (built first) for 10 minutes by
+//! default, so `all` leaves it out.
 
 use anyhow::{Result, bail};
 
@@ -17,6 +19,7 @@ pub fn run(args: &[String]) -> Result<()> {
         "factorization" => &[("oflow-factorization", "factorize")],
         "policy" => &[("oflow-policy", "policy")],
         "server" => &[("oflow-server", "server")],
+        "soak" => &[("oflow-server", "soak")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
@@ -28,17 +31,30 @@ pub fn run(args: &[String]) -> Result<()> {
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak or all"
             )
         }
     };
+    if which == "soak" {
+        phase("build oflow (release)", || {
+            run_cmd(cargo().args(["build", "--release", "-p", "oflow-cli"]))
+        })?;
+    }
     for (package, bench) in targets {
         phase(&format!("bench {bench}"), || {
             let mut cmd = cargo();
             cmd.args(["bench", "-p", package, "--bench", bench]);
+            if *bench == "soak" {
+                cmd.arg("--")
+                    .arg("--oflow")
+                    .arg(crate::oflow_bin("release"));
+            }
             if args.len() > 1 {
+                if *bench != "soak" {
+                    cmd.arg("--");
+                }
                 // cargo runs benches in the package folder: paths are the workspace's.
-                cmd.arg("--").args(args[1..].iter().map(|a| {
+                cmd.args(args[1..].iter().map(|a| {
                     let p = crate::root().join(a);
                     if p.exists() {
                         p.into_os_string()

@@ -424,13 +424,12 @@ pub fn run(args: &[String]) -> Result<()> {
         run_parallel(vec![(fs, None, logs.join("train-foresight.log")), beside])
     })?;
     if o.retrain_base {
-        progress.step("base: continue the plain policy", || {
-            run_cmd(&mut base::continue_cmd(
-                &oflow,
-                &base_dir,
-                &base::first_phase_file(&base_dir),
-            ))
-        })?;
+        base::continue_all(
+            &oflow,
+            &base_dir,
+            &base::first_phase_file(&base_dir),
+            &mut progress,
+        )?;
     }
     progress.step("stage II: fine-tune every variant", || {
         // The two that precompute foresight prototypes for every frame (the long ones) first.
@@ -590,20 +589,21 @@ fn figures(oflow: &Path, dir: &Path, stage1: &Path, base_file: &Path) -> Result<
     // a shipped base brings no metrics.
     let mut runs = Vec::new();
     let base_steps = base::trained_steps(base_file)? as f64;
-    let first_phase = base::first_phase_file(&dir.join("base"));
+    let base_dir = dir.join("base");
+    let first_phase = base::first_phase_file(&base_dir);
     let first_run = first_phase.parent().expect("a run folder").to_path_buf();
     if first_run.join("metrics.jsonl").exists() {
         runs.push(("base (plain)".to_string(), first_run, 0.0));
-        if let Some(second_run) = base_file
-            .parent()
-            .filter(|r| r.join("metrics.jsonl").exists())
-        {
-            let offset = base::trained_steps(&first_phase)? as f64;
-            runs.push((
-                "base, second phase".to_string(),
-                second_run.to_path_buf(),
-                offset,
-            ));
+        let mut before = first_phase;
+        for (_, run) in base::BASE_CONTINUATIONS {
+            let file = base::phase_file(&base_dir, run);
+            let folder = file.parent().expect("a run folder").to_path_buf();
+            if !folder.join("metrics.jsonl").exists() {
+                break;
+            }
+            let offset = base::trained_steps(&before)? as f64;
+            runs.push((format!("base, {run}"), folder, offset));
+            before = file;
         }
     }
     runs.extend(VARIANTS.iter().map(|v| {
@@ -1086,7 +1086,7 @@ fn report(
          number of steps ({FINETUNE_STEPS}, lr {FINETUNE_LR}) from one `plain` base, the \
          stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
          {base_steps} steps in all on {BASE_EPISODES_PER_TASK} demonstrations per task \
-         (`configs/base-policy.toml`, then `configs/base-policy-continue.toml`). The fine-tuned `plain` is the control for the extra \
+         (`configs/base-policy.toml`, then its continuations `configs/base-policy-continue.toml`, `-words.toml` and `-words-anneal.toml`). The fine-tuned `plain` is the control for the extra \
          training. Closed loop runs the deterministic sampler (`--noise-scale \
          {EVAL_NOISE_SCALE}`), chosen on the validation seeds, and executes 8 actions of \
          each 16-step chunk.\n\n",
@@ -1122,7 +1122,13 @@ fn report(
             let e = &r["tasks"][t];
             md.push_str(&format!(" {} {} |", pct(&e["success"]), ci(&e["ci95"])));
         }
-        md.push_str(&format!(" **{}** |\n", pct(&r["mean"])));
+        // Means to a tenth: a goal of 80 % is not met by 79.6 %, which rounds to 80.
+        md.push_str(&format!(
+            " **{}** |\n",
+            r["mean"]
+                .as_f64()
+                .map_or("–".into(), |x| format!("{:.1}", 100.0 * x))
+        ));
     }
     md.push_str(
         "\n## Paired comparisons: `oflow` against each baseline on the same episodes\n\n\
@@ -1187,13 +1193,13 @@ fn report(
         .fold(f64::INFINITY, f64::min);
     md.push_str("\n## Goals (the paper's claims at this scale)\n\n");
     md.push_str(&format!(
-        "- `plain` ≥ 80 % mean and ≥ 60 % on every task: **{:.0} %** mean, worst task {:.0} %: {}.\n",
+        "- `plain` ≥ 80 % mean and ≥ 60 % on every task: **{:.1} %** mean, worst task {:.0} %: {}.\n",
         100.0 * plain_mean,
         100.0 * plain_worst,
         met(plain_mean >= 0.8 && plain_worst >= 0.6)
     ));
     md.push_str(&format!(
-        "- `oflow` ≥ `plain` − 2 points: {:.0} % vs {:.0} %: {}.\n",
+        "- `oflow` ≥ `plain` − 2 points: {:.1} % vs {:.1} %: {}.\n",
         100.0 * mean,
         100.0 * plain_mean,
         met(mean >= plain_mean - 0.02)

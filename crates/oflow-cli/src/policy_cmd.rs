@@ -9,6 +9,7 @@ use clap::Args;
 use oflow_data::LeRobotDataset;
 use oflow_encoder::{ImageEncoder, RgbRef};
 use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
+use oflow_policy::ensemble::TemporalEnsemble;
 use oflow_policy::{Latency, LoadOptions, ObservationSource, Policy, PolicyInput};
 use oflow_sim::{ENV_STATE_DIM, Env, EnvConfig, Perturbation, PerturbationKind, STATE_DIM};
 use oflow_trainer::stage2::{
@@ -386,6 +387,11 @@ pub struct EvalArgs {
     /// Scale of the sampler's initial noise (1: GR00T's; 0: deterministic, near the mean).
     #[arg(long, default_value_t = 1.0)]
     noise_scale: f32,
+    /// Temporal ensembling (ACT's): execute at each step the mean of every predicted chunk
+    /// that covers it, the chunk of age rank i (0 the oldest) weighted exp(−COEFF·i). The
+    /// policy is still asked every --exec-horizon steps. Off by default.
+    #[arg(long, value_name = "COEFF")]
+    ensemble: Option<f32>,
     /// Rendered image side (the training data's; default 112, the simulator's).
     #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
     image_size: u32,
@@ -467,6 +473,11 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             policy.action_dim()
         );
     }
+    if let Some(m) = args.ensemble
+        && !m.is_finite()
+    {
+        bail!("--ensemble {m}: expected a finite weight coefficient (ACT uses 0.01)");
+    }
     if args.exec_horizon > policy.horizon() {
         bail!(
             "--exec-horizon {} exceeds the policy's chunk of {} actions",
@@ -518,6 +529,12 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         } else {
             Vec::new()
         };
+        let mut ensembles: Vec<TemporalEnsemble> = match args.ensemble {
+            Some(m) => (0..envs.len())
+                .map(|_| TemporalEnsemble::new(m, 3))
+                .collect(),
+            None => Vec::new(),
+        };
         let mut call = 0u64;
         loop {
             let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].done()).collect();
@@ -555,10 +572,20 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             latency.calls += 1;
             latency.observations += inputs.len();
             for (chunk, &i) in out.actions.iter().zip(&active) {
+                if let Some(e) = ensembles.get_mut(i) {
+                    e.push(envs[i].step_count() as u64, chunk);
+                }
                 for action in chunk.chunks_exact(3).take(args.exec_horizon) {
                     if envs[i].done() {
                         break;
                     }
+                    let action = match ensembles.get_mut(i) {
+                        // The chunk just pushed covers this step, so there is an action.
+                        Some(e) => e
+                            .action(envs[i].step_count() as u64)
+                            .unwrap_or_else(|| action.to_vec()),
+                        None => action.to_vec(),
+                    };
                     envs[i].step([action[0], action[1], action[2]])?;
                     // One render per step, shared by the history ring and the GIF.
                     let (ring, gif) = (recent.get_mut(i), frames.get_mut(i));
@@ -630,6 +657,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         "strength": perturbation.map(|p| p.strength),
         "exec_horizon": args.exec_horizon,
         "noise_scale": args.noise_scale,
+        "ensemble": args.ensemble,
         "seed": args.seed,
         "tasks": per_task,
         "success": total_ok as f64 / total.max(1) as f64,

@@ -41,6 +41,7 @@
 
 pub mod checkpoint;
 mod conditioner;
+pub mod ensemble;
 mod objects;
 mod policy;
 mod spec;

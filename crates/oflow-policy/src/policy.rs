@@ -280,17 +280,21 @@ impl Policy {
     }
 
     /// The image size `[height, width]` the policy needs, for encoders that take pixels as
-    /// they are (pixel-patch: the training grid times the patch side); `None` for encoders
-    /// that resize and crop any image themselves (DINOv2).
+    /// they are (pixel-patch, and a DINOv2 whose preprocessing neither resizes nor crops, as
+    /// a stage-0 encoder's: the training grid times the patch side); `None` for encoders that
+    /// resize or crop any image themselves (DINOv2 as the hub configures it).
     pub fn image_size(&self) -> Option<[usize; 2]> {
-        match &self.encoder {
-            ImageEncoder::PixelPatch(..) => {
-                let [rows, cols] = self.spec.grid;
-                let p = self.encoder.patch_size();
-                Some([rows * p, cols * p])
+        let as_is = match &self.encoder {
+            ImageEncoder::PixelPatch(..) => true,
+            ImageEncoder::Dinov2 { preprocess, .. } => {
+                preprocess.shortest_edge == 0 && preprocess.crop.contains(&0)
             }
-            ImageEncoder::Dinov2 { .. } => None,
-        }
+        };
+        as_is.then(|| {
+            let [rows, cols] = self.spec.grid;
+            let p = self.encoder.patch_size();
+            [rows * p, cols * p]
+        })
     }
 
     /// Action chunks for a batch of observations. `seed` fixes the rollout and action noise,

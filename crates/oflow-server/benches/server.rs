@@ -10,9 +10,12 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::request;
 use futures_util::{SinkExt, StreamExt};
 use oflow_policy::{LoadOptions, Policy};
-use oflow_server::msgpack::{self, map, ndarray, str_value};
+use oflow_server::msgpack;
 use oflow_server::{
     Backend, Batching, InputSpec, Observation, PolicyBackend, ServerConfig, protocol,
 };
@@ -31,22 +34,6 @@ impl Backend for Null {
             batch.len()
         ])
     }
-}
-
-fn request(spec: &InputSpec) -> Vec<u8> {
-    let [h, w] = spec.image_size.unwrap_or(spec.preferred_image_size);
-    let image: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
-    let state: Vec<u8> = (0..spec.state_dim)
-        .flat_map(|i| (0.1 * i as f32).to_le_bytes())
-        .collect();
-    msgpack::encode(&map(vec![
-        ("observation/image", ndarray("|u1", &[h, w, 3], image)),
-        (
-            "observation/state",
-            ndarray("<f4", &[spec.state_dim], state),
-        ),
-        ("prompt", str_value("push the red block to the goal")),
-    ]))
 }
 
 struct Row {

@@ -1120,15 +1120,20 @@ fn check_init(
         )));
     }
     // A longer word window only adds word tokens: every word the base read, it reads in the
-    // same slot with the same frozen embedding, and no weight depends on the window.
+    // same slot with the same frozen embedding, and no weight depends on the window. A word
+    // slot code may be added to a base without one (every table but the code is unchanged,
+    // and the run learns to read the order); once there, it must stay as it is.
     let same_vl = StandInConfig {
         max_words: spec.vl.max_words,
+        word_position_dim: spec.vl.word_position_dim,
         ..init.vl.clone()
     } == spec.vl
-        && spec.vl.max_words >= init.vl.max_words;
+        && spec.vl.max_words >= init.vl.max_words
+        && (init.vl.word_position_dim == 0
+            || init.vl.word_position_dim == spec.vl.word_position_dim);
     if !same_vl || init.observation != spec.observation {
         return Err(TrainError::Config(format!(
-            "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match; only vl.max_words may grow)",
+            "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match; only vl.max_words may grow, and vl.word_position_dim be added to a policy without one)",
             path.display(),
             init.observation.name(),
             init.vl,

@@ -515,9 +515,11 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         .to_string();
         assert!(needles.iter().all(|n| err.contains(n)), "{run}: {err}");
     }
-    // A longer word window only adds word slots: the base's weights start it unchanged.
+    // A longer word window only adds word slots, and a word slot code may be added: the
+    // base's weights start it unchanged.
     let mut more_words = config(Variant::Plain, 3);
     more_words.policy.vl.max_words = 6;
+    more_words.policy.vl.word_position_dim = 4;
     train(
         tmp.path(),
         0,
@@ -567,6 +569,22 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         err.contains("--init") && err.contains("only vl.max_words may grow"),
         "{err}"
     );
+    // Nor may its word slot code change once it has one.
+    let mut other_code = more_words.clone();
+    other_code.policy.vl.word_position_dim = 8;
+    let err = train(
+        tmp.path(),
+        0,
+        &other_code,
+        "other-word-code",
+        PolicyRunOptions {
+            init: Some(tmp.path().join("more-words").join(POLICY_FILE)),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("word_position_dim: 4"), "{err}");
     // A policy trained with another foresight checkpoint is refused as an init.
     let err = train(
         tmp.path(),

@@ -3,7 +3,7 @@
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use oflow_nn::embedding::grid_place_code;
+use oflow_nn::embedding::{SinusoidalConfig, grid_place_code};
 
 use crate::VlError;
 
@@ -47,6 +47,14 @@ pub struct StandInConfig {
     /// a token's content but not its place cannot say where the object it found is.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub position_dim: usize,
+    /// Width of the fixed sinusoidal code of each word's slot (its index in the instruction;
+    /// even; default 0: none), projected to `width` by its own frozen matrix and added to the
+    /// word's token. Without it the word tokens are a bag: "push the red block into the blue
+    /// zone" and "push the blue block into the red zone" give the same tokens, and which color
+    /// names the block must be found in the image. A language model's positions say it. The
+    /// code of a slot does not depend on `max_words`, so a longer window keeps every slot's.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub word_position_dim: usize,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -79,6 +87,7 @@ impl Default for StandInConfig {
             buckets: d_buckets(),
             seed: 0,
             position_dim: 0,
+            word_position_dim: 0,
         }
     }
 }
@@ -102,6 +111,8 @@ pub struct StandIn {
     words: Tensor<2>,
     /// `[pool², width]`: each pooled image token's projected place code (`position_dim > 0`).
     places: Option<Tensor<2>>,
+    /// `[max_words, width]`: each word slot's projected code (`word_position_dim > 0`).
+    slots: Option<Tensor<2>>,
 }
 
 /// Lower-cased alphanumeric words of an instruction.
@@ -150,11 +161,30 @@ impl StandIn {
                 .val();
             code.matmul(matrix)
         });
+        // Drawn last, so configs without a word code keep every other table.
+        let slots = (config.word_position_dim >= 2).then(|| {
+            let width = config.word_position_dim / 2 * 2;
+            let index: Vec<f32> = (0..config.max_words).map(|s| s as f32).collect();
+            // The transformer's code of an integer position (sines, then cosines).
+            let code = SinusoidalConfig {
+                dim: width,
+                max_period: 10000.0,
+                cos_first: false,
+                freq_shift: 0.0,
+            }
+            .features(&index, device);
+            // Entries of mean square 1/2, as the place code's: unit-variance outputs.
+            let matrix = init
+                .normal([width, config.width], (2.0 / width as f32).sqrt(), device)
+                .val();
+            code.matmul(matrix)
+        });
         Self {
             config,
             projection,
             words,
             places,
+            slots,
         }
     }
 
@@ -188,13 +218,15 @@ impl StandIn {
             || cols % p != 0
             || instructions.len() != b
             || !c.position_dim.is_multiple_of(4)
+            || !c.word_position_dim.is_multiple_of(2)
         {
             return Err(VlError::Shape(format!(
                 "patches [{b}, {l}, {d}] on a {rows}x{cols} grid with {} instructions: expected width {}, \
-                 rows·cols tokens, sides divisible by pool = {p}, one instruction per frame, position_dim = {} a multiple of 4",
+                 rows·cols tokens, sides divisible by pool = {p}, one instruction per frame, position_dim = {} a multiple of 4, word_position_dim = {} even",
                 instructions.len(),
                 c.encoder_dim,
-                c.position_dim
+                c.position_dim,
+                c.word_position_dim
             )));
         }
         let device = patches.device();
@@ -236,8 +268,11 @@ impl StandIn {
             .words
             .clone()
             .select(0, ids)
-            .reshape([b, c.max_words, c.width])
-            * keep;
+            .reshape([b, c.max_words, c.width]);
+        let word_tokens = match &self.slots {
+            Some(slots) => word_tokens + slots.clone().unsqueeze_dim::<3>(0),
+            None => word_tokens,
+        } * keep;
         let tokens = Tensor::cat(vec![image, word_tokens], 1);
         let mask = Tensor::<2, Bool>::from_data(TensorData::new(real, [b, t]), &device);
         Ok(VlTokens { tokens, mask })
@@ -258,6 +293,7 @@ mod tests {
             buckets: 64,
             seed: 1,
             position_dim: 0,
+            word_position_dim: 0,
         }
     }
 
@@ -387,6 +423,66 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("pool = 2"), "{err}");
+    }
+
+    #[test]
+    fn word_slot_code_orders_the_words_and_keeps_the_tables() {
+        let device = Device::flex();
+        let coded = |max_words| {
+            StandIn::new(
+                StandInConfig {
+                    word_position_dim: 6,
+                    max_words,
+                    ..small()
+                },
+                &device,
+            )
+        };
+        let (plain, ordered) = (StandIn::new(small(), &device), coded(3));
+        let v = |t: &Tensor<2>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(v(&ordered.projection), v(&plain.projection));
+        assert_eq!(v(&ordered.words), v(&plain.words));
+        let words_of = |vl: &StandIn, text: &str| -> Vec<f32> {
+            let out = vl
+                .encode(Tensor::zeros([1, 16, 4], &device), [4, 4], &[text])
+                .unwrap();
+            out.tokens.into_data().try_to_vec::<f32>().unwrap()[64..].to_vec()
+        };
+        // Without the code, swapping two words swaps their tokens: the bag is the same.
+        let (a, b) = (
+            words_of(&plain, "red to blue"),
+            words_of(&plain, "blue to red"),
+        );
+        assert_eq!(a[..16], b[32..]);
+        // With it, "red" in slot 0 is another token than "red" in slot 2.
+        let (a, b) = (
+            words_of(&ordered, "red to blue"),
+            words_of(&ordered, "blue to red"),
+        );
+        assert!((0..16).any(|k| (a[k] - b[32 + k]).abs() > 1e-3));
+        // Each slot adds its code: slot 0's is sin 0 = 0, cos 0 = 1 through the matrix.
+        let slots = v(ordered.slots.as_ref().unwrap());
+        for k in 0..16 {
+            let plain_word = words_of(&plain, "red to blue")[k];
+            assert!((a[k] - plain_word - slots[k]).abs() < 1e-5);
+        }
+        // Empty slots stay zero, and a longer window keeps every slot's code.
+        let short = words_of(&ordered, "red");
+        assert!(short[16..].iter().all(|x| *x == 0.0));
+        let longer = v(coded(5).slots.as_ref().unwrap());
+        assert_eq!(longer[..48], slots[..]);
+        let odd = StandIn::new(
+            StandInConfig {
+                word_position_dim: 3,
+                ..small()
+            },
+            &device,
+        );
+        let err = odd
+            .encode(Tensor::zeros([1, 16, 4], &device), [4, 4], &["x"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("word_position_dim = 3"), "{err}");
     }
 
     #[test]

@@ -458,14 +458,21 @@ mod tests {
             "data": {"dataset": root().join("runs/base/data"), "cache": "/elsewhere/latents"},
             "policy": {"encoder": {"kind": "dinov2", "weights": root().join("configs/encoders/sim-mim")}},
         });
-        let header = serde_json::json!({
-            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "7", "oflow.init_steps": "40"},
-            "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
-        });
-        let head = serde_json::to_vec(&header).unwrap();
-        let mut file = (head.len() as u64).to_le_bytes().to_vec();
-        file.extend_from_slice(&head);
-        file.extend_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8]);
+        // A one-tensor safetensors file with `metadata`, and its header.
+        let policy_file = |metadata: Value| {
+            let header = serde_json::json!({
+                "__metadata__": metadata,
+                "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
+            });
+            let head = serde_json::to_vec(&header).unwrap();
+            let mut file = (head.len() as u64).to_le_bytes().to_vec();
+            file.extend_from_slice(&head);
+            file.extend_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8]);
+            (file, header)
+        };
+        let (file, header) = policy_file(serde_json::json!(
+            {"oflow.config": config.to_string(), "oflow.step": "7", "oflow.init_steps": "40"}
+        ));
         let from = tmp.join("policy.safetensors");
         std::fs::write(&from, &file).unwrap();
         let to = tmp.join("policies/base.safetensors");
@@ -492,14 +499,9 @@ mod tests {
         assert_eq!(c["data"]["cache"], "latents");
         // A continued policy that does not say what it continued gets the first phase's
         // provenance; one that names another first phase is refused.
-        let header = serde_json::json!({
-            "__metadata__": {"oflow.config": config.to_string(), "oflow.step": "5"},
-            "w": {"dtype": "F32", "shape": [2], "data_offsets": [0, 8]},
-        });
-        let head = serde_json::to_vec(&header).unwrap();
-        let mut second = (head.len() as u64).to_le_bytes().to_vec();
-        second.extend_from_slice(&head);
-        second.extend_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8]);
+        let (second, _) = policy_file(serde_json::json!(
+            {"oflow.config": config.to_string(), "oflow.step": "5"}
+        ));
         let second_file = tmp.join("second.safetensors");
         std::fs::write(&second_file, &second).unwrap();
         let continued = tmp.join("policies/continued.safetensors");

@@ -5,6 +5,8 @@
 //! `soak` drives the release `oflow serve` as a process (built first) for 10 minutes by
 //! default, so `all` leaves it out.
 
+use std::ffi::OsString;
+
 use anyhow::{Result, bail};
 
 use crate::{cargo, phase, run_cmd};
@@ -44,24 +46,22 @@ pub fn run(args: &[String]) -> Result<()> {
         phase(&format!("bench {bench}"), || {
             let mut cmd = cargo();
             cmd.args(["bench", "-p", package, "--bench", bench]);
+            let mut bench_args: Vec<OsString> = Vec::new();
             if *bench == "soak" {
-                cmd.arg("--")
-                    .arg("--oflow")
-                    .arg(crate::oflow_bin("release"));
+                bench_args.push("--oflow".into());
+                bench_args.push(crate::oflow_bin("release").into());
             }
-            if args.len() > 1 {
-                if *bench != "soak" {
-                    cmd.arg("--");
+            // cargo runs benches in the package folder: paths are the workspace's.
+            bench_args.extend(args.iter().skip(1).map(|a| {
+                let p = crate::root().join(a);
+                if p.exists() {
+                    p.into_os_string()
+                } else {
+                    a.into()
                 }
-                // cargo runs benches in the package folder: paths are the workspace's.
-                cmd.args(args[1..].iter().map(|a| {
-                    let p = crate::root().join(a);
-                    if p.exists() {
-                        p.into_os_string()
-                    } else {
-                        a.into()
-                    }
-                }));
+            }));
+            if !bench_args.is_empty() {
+                cmd.arg("--").args(bench_args);
             }
             run_cmd(&mut cmd)
         })?;

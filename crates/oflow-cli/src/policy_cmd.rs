@@ -579,13 +579,10 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                     if envs[i].done() {
                         break;
                     }
-                    let action = match ensembles.get_mut(i) {
-                        // The chunk just pushed covers this step, so there is an action.
-                        Some(e) => e
-                            .action(envs[i].step_count() as u64)
-                            .unwrap_or_else(|| action.to_vec()),
-                        None => action.to_vec(),
-                    };
+                    // The chunk just pushed covers this step, so an ensemble has an action.
+                    let step = envs[i].step_count() as u64;
+                    let ensembled = ensembles.get_mut(i).and_then(|e| e.action(step));
+                    let action = ensembled.as_deref().unwrap_or(action);
                     envs[i].step([action[0], action[1], action[2]])?;
                     // One render per step, shared by the history ring and the GIF.
                     let (ring, gif) = (recent.get_mut(i), frames.get_mut(i));

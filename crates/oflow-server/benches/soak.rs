@@ -187,7 +187,7 @@ struct Bodies {
 }
 
 /// What went wrong for the clients (lost requests, failed connects), for the report.
-type Losses = Arc<Mutex<Vec<String>>>;
+type Problems = Arc<Mutex<Vec<String>>>;
 
 async fn client(
     url: String,
@@ -195,22 +195,22 @@ async fn client(
     deadline: Instant,
     bodies: Arc<Bodies>,
     counts: Arc<Counts>,
-    losses: Losses,
+    problems: Problems,
 ) {
     let mut draw = Draw(0x50a4 ^ index.wrapping_mul(0x1000_0000_01b3));
-    let lose = |why: String| losses.lock().unwrap().push(why);
+    let report = |why: String| problems.lock().unwrap().push(why);
     'connect: while Instant::now() < deadline {
         let mut ws = match tokio_tungstenite::connect_async(&url).await {
             Ok((ws, _)) => ws,
             Err(e) => {
-                lose(format!("client {index}: connect failed: {e}"));
+                report(format!("client {index}: connect failed: {e}"));
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 continue;
             }
         };
         add(&counts.connections);
         if !matches!(next_message(&mut ws).await, Some(Message::Binary(_))) {
-            lose(format!("client {index}: no metadata message on connect"));
+            report(format!("client {index}: no metadata message on connect"));
             continue;
         }
         while Instant::now() < deadline {
@@ -224,7 +224,7 @@ async fn client(
                         .await
                         .is_err()
                     {
-                        lose(format!("client {index}: sending a valid request failed"));
+                        report(format!("client {index}: sending a valid request failed"));
                         continue 'connect;
                     }
                     match next_message(&mut ws).await {
@@ -235,17 +235,17 @@ async fn client(
                                 _ => None,
                             }) {
                             Some(n) if n == bodies.horizon_x_dim => add(&counts.valid_answered),
-                            other => lose(format!(
+                            other => report(format!(
                                 "client {index}: a reply without {} actions ({other:?})",
                                 bodies.horizon_x_dim
                             )),
                         },
                         Some(other) => {
-                            lose(format!("client {index}: a valid request got {other:?}"));
+                            report(format!("client {index}: a valid request got {other:?}"));
                             continue 'connect;
                         }
                         None => {
-                            lose(format!("client {index}: a valid request got no answer"));
+                            report(format!("client {index}: a valid request got no answer"));
                             continue 'connect;
                         }
                     }
@@ -436,7 +436,7 @@ fn run() -> Result<(), String> {
         .build()
         .map_err(|e| e.to_string())?;
     let counts = Arc::new(Counts::default());
-    let losses: Losses = Arc::default();
+    let problems: Problems = Arc::default();
     // Warm-up: one client, one request (first-call allocations), then the idle counts.
     runtime.block_on(warm_up(&url, &bodies))?;
     std::thread::sleep(Duration::from_secs(2));
@@ -489,7 +489,7 @@ fn run() -> Result<(), String> {
                     deadline,
                     bodies.clone(),
                     counts.clone(),
-                    losses.clone(),
+                    problems.clone(),
                 ))
             })
             .collect();
@@ -641,8 +641,8 @@ fn run() -> Result<(), String> {
         );
     }
     println!("\nserver: {summary}");
-    let losses = losses.lock().unwrap();
-    for l in losses.iter().take(10) {
+    let problems = problems.lock().unwrap();
+    for l in problems.iter().take(10) {
         eprintln!("soak: {l}");
     }
     let failed: Vec<&str> = checks

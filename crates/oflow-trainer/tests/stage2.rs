@@ -234,6 +234,21 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
     }
 }
 
+/// [`train`] started from the policy `init` (`--init`).
+fn train_from(
+    dir: &Path,
+    foresight_seed: u64,
+    config: &PolicyTrainConfig,
+    run: &str,
+    init: &Path,
+) -> Result<Vec<PolicyStepReport>, oflow_trainer::TrainError> {
+    let options = PolicyRunOptions {
+        init: Some(init.to_path_buf()),
+        ..Default::default()
+    };
+    train(dir, foresight_seed, config, run, options)
+}
+
 fn train(
     dir: &Path,
     foresight_seed: u64,
@@ -420,17 +435,7 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         let mut cfg = config(v, 3);
         cfg.train.branch_lr = (v == Variant::Oflow).then_some(1e-2);
         cfg.policy.object_place_dim = if v == Variant::Oflow { 0 } else { 4 };
-        let reports = train(
-            tmp.path(),
-            0,
-            &cfg,
-            v.name(),
-            PolicyRunOptions {
-                init: Some(plain_file.clone()),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let reports = train_from(tmp.path(), 0, &cfg, v.name(), &plain_file).unwrap();
         assert_eq!(reports.len(), 3, "{}", v.name());
         for r in &reports {
             match (r.branch_lr, cfg.train.branch_lr) {
@@ -501,18 +506,9 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
             &["--init", "[policy] vl and observation must match"][..],
         ),
     ] {
-        let err = train(
-            tmp.path(),
-            0,
-            cfg,
-            run,
-            PolicyRunOptions {
-                init: Some(plain_file.clone()),
-                ..Default::default()
-            },
-        )
-        .unwrap_err()
-        .to_string();
+        let err = train_from(tmp.path(), 0, cfg, run, &plain_file)
+            .unwrap_err()
+            .to_string();
         assert!(needles.iter().all(|n| err.contains(n)), "{run}: {err}");
     }
     // A longer word window only adds word slots, and a word slot code may be added: the
@@ -520,17 +516,7 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     let mut more_words = config(Variant::Plain, 3);
     more_words.policy.vl.max_words = 6;
     more_words.policy.vl.word_position_dim = 4;
-    train(
-        tmp.path(),
-        0,
-        &more_words,
-        "more-words",
-        PolicyRunOptions {
-            init: Some(plain_file.clone()),
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    train_from(tmp.path(), 0, &more_words, "more-words", &plain_file).unwrap();
     // The continued policy names what it started from and counts its steps.
     let meta = |file: &Path| checkpoint::read_header(file).unwrap().metadata;
     let (base_meta, more_meta) = (
@@ -553,15 +539,12 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     );
     assert_eq!(base_meta.get(checkpoint::KEY_INIT_STEPS), None);
     // It may not shrink: the base learned to read the words beyond the shorter window.
-    let err = train(
+    let err = train_from(
         tmp.path(),
         0,
         &config(Variant::Plain, 3),
         "fewer-words",
-        PolicyRunOptions {
-            init: Some(tmp.path().join("more-words").join(POLICY_FILE)),
-            ..Default::default()
-        },
+        &tmp.path().join("more-words").join(POLICY_FILE),
     )
     .unwrap_err()
     .to_string();
@@ -572,29 +555,23 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
     // Nor may its word slot code change once it has one.
     let mut other_code = more_words.clone();
     other_code.policy.vl.word_position_dim = 8;
-    let err = train(
+    let err = train_from(
         tmp.path(),
         0,
         &other_code,
         "other-word-code",
-        PolicyRunOptions {
-            init: Some(tmp.path().join("more-words").join(POLICY_FILE)),
-            ..Default::default()
-        },
+        &tmp.path().join("more-words").join(POLICY_FILE),
     )
     .unwrap_err()
     .to_string();
     assert!(err.contains("word_position_dim: 4"), "{err}");
     // A policy trained with another foresight checkpoint is refused as an init.
-    let err = train(
+    let err = train_from(
         tmp.path(),
         1,
         &config(Variant::Oflow, 3),
         "other-foresight",
-        PolicyRunOptions {
-            init: Some(tmp.path().join("oflow").join(POLICY_FILE)),
-            ..Default::default()
-        },
+        &tmp.path().join("oflow").join(POLICY_FILE),
     )
     .unwrap_err()
     .to_string();

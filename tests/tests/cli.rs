@@ -836,6 +836,77 @@ fn factorize_viz_draws_one_panel_per_k() {
     );
 }
 
+/// `oflow factorize masks`: one entry per task, each frame's best cluster never above the patch
+/// grid's ceiling (a cluster is a union of patches), the object's size as rendered, and bad
+/// settings refused by name.
+#[test]
+fn factorize_masks_scores_clusters_under_the_patch_ceiling() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let encoder = root.join("configs/encoders/pixel-patch.toml");
+    let encoder_s = encoder.to_str().unwrap();
+    let report = ok_json(&[
+        "factorize",
+        "masks",
+        "--encoder",
+        encoder_s,
+        "--task",
+        "reach,handover",
+        "--episodes",
+        "2",
+        "--every",
+        "2",
+        "--k",
+        "2,8",
+        "--json",
+    ]);
+    let tasks = report["tasks"].as_array().unwrap();
+    assert_eq!(tasks.len(), 2);
+    for (t, name) in tasks.iter().zip(["reach", "handover"]) {
+        assert_eq!(t["task"], name);
+        assert!(t["frames"].as_u64().unwrap() > 4, "{t}");
+        let (iou, ceiling) = (
+            t["mean_iou"].as_f64().unwrap(),
+            t["mean_patch_ceiling"].as_f64().unwrap(),
+        );
+        assert!(iou > 0.0 && iou <= ceiling + 1e-12 && ceiling < 1.0, "{t}");
+        assert!(
+            t["covered"].as_f64().unwrap() <= t["ceiling_covered"].as_f64().unwrap(),
+            "{t}"
+        );
+        for k in ["2", "8"] {
+            assert!(
+                t["mean_iou_per_k"][k].as_f64().unwrap() <= iou + 1e-12,
+                "{t}"
+            );
+        }
+        // A 0.03 m marker or ball at 112 px: about 35 pixels (fewer while the gripper hides it).
+        let px = t["mean_object_pixels"].as_f64().unwrap();
+        assert!((15.0..45.0).contains(&px), "{t}");
+    }
+    let err = err_line(&[
+        "factorize",
+        "masks",
+        "--encoder",
+        encoder_s,
+        "--task",
+        "reach",
+        "--threshold",
+        "1.5",
+    ]);
+    assert!(err.contains("--threshold 1.5"), "{err}");
+    let err = err_line(&[
+        "factorize",
+        "masks",
+        "--encoder",
+        encoder_s,
+        "--task",
+        "reach",
+        "--k",
+        "0",
+    ]);
+    assert!(err.contains("--k [0]"), "{err}");
+}
+
 /// `oflow probe` on what `oflow sim collect` and `encode-dataset` write: one entry per task with
 /// the task's quantities (reach: gripper and goal, no object; handover: no goal; 10 episodes so
 /// that the validation and test splits hold two goals each), and a dataset

@@ -267,11 +267,24 @@ fn safetensors_headers_and_policy_metadata() {
         }
     }
     let path = Path::new("fuzz.safetensors");
+    // The tensor data (5.5 MiB) sits at the end of one buffer with room before it, and each
+    // case writes its header just in front: copying the data per case capped the harness at
+    // about 2,200 cases/s. A header longer than the room takes the copying path.
+    let room = 2 * header.len() + (64 << 10);
+    let mut framed = vec![0u8; room];
+    framed.extend_from_slice(&data);
     fuzz("safetensors", 20_000, &[header], mutate, |header| {
-        let mut input = header.to_vec();
-        input.extend_from_slice(&data);
-        let _ = oflow_nn::store::safetensors_metadata(&input);
-        let _ = oflow_policy::checkpoint::header(path, &input);
+        let copied;
+        let input: &[u8] = if header.len() <= room {
+            let start = room - header.len();
+            framed[start..room].copy_from_slice(header);
+            &framed[start..]
+        } else {
+            copied = [header, &data[..]].concat();
+            &copied
+        };
+        let _ = oflow_nn::store::safetensors_metadata(input);
+        let _ = oflow_policy::checkpoint::header(path, input);
     });
 }
 

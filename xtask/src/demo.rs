@@ -63,6 +63,10 @@ const ROBUSTNESS_PHASE: &str = "evaluate under perturbations";
 /// the shipped base solves 63.2 % there with it against 56.0 % with GR00T's unit noise
 /// (33 / 15 episodes, exact McNemar p = 0.013), and 0.5 gives 57.2 % (docs/BENCHMARKS.md).
 const EVAL_NOISE_SCALE: &str = "0";
+/// Held-out expert episodes per task for the object-mask check, from this seed: away from the
+/// demonstrations (from 0) and both evaluation ranges.
+const MASK_EPISODES: &str = "10";
+const MASK_SEED: &str = "20000";
 /// First seed of the test range: the reported numbers (demonstrations use seeds from 0).
 const TEST_SEED: &str = "30000";
 /// First seed of the validation range: where choices are made (`--validation`).
@@ -337,18 +341,24 @@ pub fn run(args: &[String]) -> Result<()> {
         encode_dataset(&oflow, &data, &encoder_file, &latents)
     })?;
     // What a linear map can read off the encoder's latents: if the objects' positions are not
-    // there, no policy on them will find the objects (report section "Linear probe").
+    // there, no policy on them will find the objects (report section "Linear probe"). Beside
+    // it, on the other core, whether one K-means cluster covers each task's object (section
+    // "Object masks"), on held-out expert episodes.
     progress.step("linear probe of the encoder", || {
         let mut cmd = Command::new(&oflow);
         cmd.args(["probe", "--json", "--dataset"])
             .arg(&data)
             .arg("--cache")
             .arg(&latents);
-        run_parallel(vec![(
-            cmd,
-            Some(dir.join("probe.json")),
-            logs.join("probe.log"),
-        )])
+        let mut masks = Command::new(&oflow);
+        masks
+            .args(["factorize", "masks", "--json", "--encoder"])
+            .arg(&encoder_file)
+            .args(["--episodes", MASK_EPISODES, "--seed", MASK_SEED]);
+        run_parallel(vec![
+            (cmd, Some(dir.join("probe.json")), logs.join("probe.log")),
+            (masks, Some(dir.join("masks.json")), logs.join("masks.log")),
+        ])
     })?;
     let base_dir = dir.join("base");
     let base_file = if o.retrain_base {
@@ -943,6 +953,51 @@ fn probe_section(probe: &Value) -> String {
     md
 }
 
+/// The report's table of `oflow factorize masks --json`: per task, how often the best K-means
+/// cluster covers the object, beside the patch grid's own ceiling.
+fn masks_section(masks: &Value) -> String {
+    let mut md = format!(
+        "\n## Object masks against K-means clusters ({})\n\n\
+         Per frame of {} held-out expert episodes per task (seeds from {}, every {}th step), the \
+         K-means cluster (K in {}) of the frame's patch latents that best overlaps the simulator's \
+         mask of the task's object (in reach, the marker), as IoU at pixel resolution; the patch \
+         ceiling is the best IoU any union of whole {}-px patches reaches. Goal: IoU ≥ {} on ≥ 80 % \
+         of the frames of every task.\n\n\
+         | task | frames | IoU ≥ {} | mean IoU | patch ceiling ≥ {} | mean ceiling | object px |\n\
+         |---|---|---|---|---|---|---|\n",
+        masks["encoder"].as_str().unwrap_or("?"),
+        masks["episodes_per_task"],
+        masks["seed"],
+        masks["every"],
+        masks["k"]
+            .as_array()
+            .map(|k| k
+                .iter()
+                .map(|v| v.to_string())
+                .collect::<Vec<_>>()
+                .join(", "))
+            .unwrap_or_default(),
+        masks["patch_size"],
+        masks["threshold"],
+        masks["threshold"],
+        masks["threshold"],
+    );
+    for t in masks["tasks"].as_array().into_iter().flatten() {
+        let f = |key: &str| t[key].as_f64().unwrap_or(f64::NAN);
+        md.push_str(&format!(
+            "| {} | {} | {:.0} % | {:.2} | {:.0} % | {:.2} | {:.0} |\n",
+            t["task"].as_str().unwrap_or("?"),
+            t["frames"],
+            100.0 * f("covered"),
+            f("mean_iou"),
+            100.0 * f("ceiling_covered"),
+            f("mean_patch_ceiling"),
+            f("mean_object_pixels"),
+        ));
+    }
+    md
+}
+
 /// One paired comparison as table cells: "a / b" episodes won by each side, and p.
 fn paired_cells(v: &Value) -> String {
     format!(
@@ -1261,6 +1316,11 @@ fn report(
         ));
     }
     md.push_str(&probe_section(&read_json(&dir.join("probe.json"))?));
+    // Folders made before the mask check have no masks.json.
+    let masks = dir.join("masks.json");
+    if masks.exists() {
+        md.push_str(&masks_section(&read_json(&masks)?));
+    }
     md.push_str("\n## Prototype precomputation\n\n");
     md.push_str(&format!(
         "With precomputed prototypes a fine-tuning step took {on_ms:.1} ms after {pre_s:.1} s of \
@@ -1540,6 +1600,12 @@ mod tests {
             {"task": "reach", "quantities": [{"quantity": "goal", "test_r2": 0.25, "val_r2": 0.5}]}
         ]});
         std::fs::write(dir.join("probe.json"), probe.to_string()).unwrap();
+        let masks = json!({"encoder": "pixel-patch", "patch_size": 14, "episodes_per_task": 10,
+            "seed": 20000, "every": 4, "k": [2, 4, 8], "threshold": 0.5, "tasks": [
+            {"task": "push", "frames": 120, "covered": 0.25, "mean_iou": 0.31,
+             "ceiling_covered": 0.5, "mean_patch_ceiling": 0.42, "mean_object_pixels": 61.2}
+        ]});
+        std::fs::write(dir.join("masks.json"), masks.to_string()).unwrap();
         let o = Options {
             run_dir: dir.clone(),
             robustness: false,
@@ -1581,6 +1647,9 @@ mod tests {
             "test seeds from 30000",
             "| no-foresight | 10 / 0 | 0.002 |",
             "| reach | goal | 0.25 | 0.50 |",
+            "## Object masks against K-means clusters (pixel-patch)",
+            "(K in 2, 4, 8)",
+            "| push | 120 | 25 % | 0.31 | 50 % | 0.42 | 61 |",
             "`plain` ≥ 80 % mean",
             "trained for 123 steps in all on 600 demonstrations per task",
             "in 1.3 min",

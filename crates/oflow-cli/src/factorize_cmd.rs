@@ -1,6 +1,7 @@
-//! `oflow factorize` (hierarchical K-means over a `features` tensor in a safetensors file) and
+//! `oflow factorize` (hierarchical K-means over a `features` tensor in a safetensors file),
 //! `oflow factorize viz` (per-patch cluster maps of one image at several K, the paper's
-//! figure).
+//! figure) and `oflow factorize masks` (how well the best cluster of each frame covers the
+//! task's object mask, on held-out simulator episodes).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -26,6 +27,50 @@ pub struct FactorizeCmd {
 enum FactorizeSub {
     /// Per-patch cluster maps over an image for several K (PNG).
     Viz(VizArgs),
+    /// Object-mask IoU of the best K-means cluster per frame, on scripted-expert episodes
+    /// rendered with the simulator's masks of each task's object (a diagnostic of the encoder).
+    Masks(MasksArgs),
+}
+
+#[derive(Args)]
+struct MasksArgs {
+    /// Encoder config (configs/encoders/*.toml).
+    #[arg(long)]
+    encoder: PathBuf,
+    /// Task name, a comma-separated list, or `all`.
+    #[arg(long, default_value = "all")]
+    task: String,
+    /// Scripted-expert episodes per task.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// First episode seed (episode k uses seed + k): keep it away from the training data's
+    /// seeds (from 0) and the policy evaluation ranges (10000, 30000).
+    #[arg(long, default_value_t = 20_000)]
+    seed: u64,
+    /// Use every N-th step of each episode.
+    #[arg(long, default_value_t = 4)]
+    every: usize,
+    /// Rendered image side (the training data's).
+    #[arg(long, default_value_t = oflow_sim::DEFAULT_IMAGE_SIZE)]
+    size: u32,
+    /// Cluster counts; a frame's score is its best cluster over all of them.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,8")]
+    k: Vec<usize>,
+    /// Lloyd iterations at most.
+    #[arg(long, default_value_t = 8)]
+    iters: usize,
+    /// Seed of the k-means++ draws.
+    #[arg(long, default_value_t = 0)]
+    kmeans_seed: u64,
+    /// A frame is covered when its best cluster's IoU reaches this.
+    #[arg(long, default_value_t = 0.5)]
+    threshold: f64,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
 }
 
 #[derive(Args)]
@@ -88,6 +133,7 @@ struct VizArgs {
 pub fn run(cmd: FactorizeCmd) -> Result<()> {
     match cmd.viz {
         Some(FactorizeSub::Viz(args)) => viz(args),
+        Some(FactorizeSub::Masks(args)) => masks(args),
         None => factorize(cmd.run),
     }
 }
@@ -338,4 +384,243 @@ fn labeled(panel: Image, text: &str) -> Image {
     draw_text(&mut out, 2, 3, text, [0, 0, 0], 1);
     out.blit(&panel, 0, 14);
     out
+}
+
+/// One task's frames: every `every`-th step of its expert episodes, with the object's mask.
+struct MaskFrames {
+    images: Vec<oflow_sim::Image>,
+    masks: Vec<Vec<bool>>,
+}
+
+fn mask_frames(task: oflow_sim::Task, args: &MasksArgs) -> Result<MaskFrames> {
+    let mut out = MaskFrames {
+        images: Vec::new(),
+        masks: Vec::new(),
+    };
+    for k in 0..args.episodes as u64 {
+        let config = oflow_sim::EnvConfig::new(task, args.seed + k).with_image_size(args.size);
+        let mut env = oflow_sim::Env::new(config.clone())?;
+        let mut expert = oflow_sim::Expert::new(&config);
+        let mut step = 0usize;
+        while !env.done() {
+            if step.is_multiple_of(args.every) {
+                out.images.push(env.render());
+                out.masks.push(env.target_mask());
+            }
+            let action = expert.act(&env);
+            env.step(action)?;
+            step += 1;
+        }
+    }
+    Ok(out)
+}
+
+/// `mask` (`size`×`size`) in the encoder's view: the same resize and crop as the image,
+/// applied to a white-on-black picture of it, thresholded at one half.
+fn mask_in_view(
+    encoder: &ImageEncoder,
+    mask: &[bool],
+    size: u32,
+) -> Result<(Vec<bool>, [usize; 2])> {
+    let rgb: Vec<u8> = mask
+        .iter()
+        .flat_map(|&m| if m { [255u8; 3] } else { [0u8; 3] })
+        .collect();
+    let (w, h, view) = encoder.view(oflow_encoder::RgbRef {
+        width: size,
+        height: size,
+        data: &rgb,
+    })?;
+    let on = view.chunks_exact(3).map(|px| px[0] >= 128).collect();
+    Ok((on, [h as usize, w as usize]))
+}
+
+#[derive(serde::Serialize)]
+struct TaskMasks {
+    task: String,
+    /// Frames scored (the object visible).
+    frames: usize,
+    /// Frames without a visible object (hidden by the gripper or gone), not scored.
+    skipped: usize,
+    /// Fraction of scored frames whose best cluster reaches the threshold.
+    covered: f64,
+    /// Mean of the best cluster's IoU.
+    mean_iou: f64,
+    /// Per K: mean over frames of that K's best cluster's IoU.
+    mean_iou_per_k: BTreeMap<usize, f64>,
+    /// Mean over frames of the best IoU any union of whole patches reaches.
+    mean_patch_ceiling: f64,
+    /// Fraction of frames whose patch ceiling reaches the threshold: no clustering of these
+    /// patches can cover more.
+    ceiling_covered: f64,
+    /// Mean object size in pixels of the rendered frame.
+    mean_object_pixels: f64,
+}
+
+fn masks(args: MasksArgs) -> Result<()> {
+    if args.every == 0 || args.episodes == 0 {
+        bail!("--every and --episodes must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&args.threshold) {
+        bail!("--threshold {}: expected an IoU in [0, 1]", args.threshold);
+    }
+    if args.k.is_empty() || args.k.contains(&0) {
+        bail!("--k {:?}: expected cluster counts of at least 1", args.k);
+    }
+    let device = oflow_core::device::parse_device(&args.device)?;
+    let spec = EncoderSpec::from_file(&args.encoder)?;
+    let encoder = ImageEncoder::from_spec(&spec, &device)?;
+    let patch = encoder.patch_size();
+    let kmeans = args
+        .k
+        .iter()
+        .map(|&k| {
+            KMeansConfig {
+                iters: args.iters,
+                seed: args.kmeans_seed,
+                ..KMeansConfig::new(k)
+            }
+            .init()
+            .map_err(anyhow::Error::from)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut report = Vec::new();
+    for task in crate::sim_cmd::parse_tasks(&args.task)? {
+        let frames = mask_frames(task, &args).with_context(|| format!("{task}: rendering"))?;
+        let mut scored = TaskMasks {
+            task: task.name().to_string(),
+            frames: 0,
+            skipped: 0,
+            covered: 0.0,
+            mean_iou: 0.0,
+            mean_iou_per_k: args.k.iter().map(|&k| (k, 0.0)).collect(),
+            mean_patch_ceiling: 0.0,
+            ceiling_covered: 0.0,
+            mean_object_pixels: 0.0,
+        };
+        // Batches bound memory for wide encoders.
+        for (images, masks) in frames.images.chunks(64).zip(frames.masks.chunks(64)) {
+            let refs: Vec<_> = images
+                .iter()
+                .map(|i| oflow_encoder::RgbRef {
+                    width: i.width,
+                    height: i.height,
+                    data: &i.rgb,
+                })
+                .collect();
+            let tokens = encoder.encode(&refs, &device)?;
+            let labels = kmeans
+                .iter()
+                .map(|km| {
+                    let c = km
+                        .forward(tokens.clone())
+                        .with_context(|| format!("{task}: K = {}", km.config().k))?;
+                    ints(c.assignments)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let per_frame = tokens.dims()[1];
+            for (f, mask) in masks.iter().enumerate() {
+                let (view_mask, view) = mask_in_view(&encoder, mask, args.size)?;
+                let grid = [view[0] / patch, view[1] / patch];
+                if grid[0] * grid[1] != per_frame {
+                    bail!(
+                        "{}: {per_frame} patch tokens for a {}x{} view of patch {patch}, expected {}",
+                        args.encoder.display(),
+                        view[0],
+                        view[1],
+                        grid[0] * grid[1]
+                    );
+                }
+                let Some(ceiling) = oflow_probe::masks::patch_ceiling_iou(grid, &view_mask, view)?
+                else {
+                    scored.skipped += 1;
+                    continue;
+                };
+                let mut best = 0.0f64;
+                for (level, k) in labels.iter().zip(&args.k) {
+                    let assignments: Vec<usize> = level[f * per_frame..(f + 1) * per_frame]
+                        .iter()
+                        .map(|&c| c as usize)
+                        .collect();
+                    let iou =
+                        oflow_probe::masks::best_cluster_iou(&assignments, grid, &view_mask, view)?
+                            .map_or(0.0, |o| o.iou);
+                    *scored
+                        .mean_iou_per_k
+                        .get_mut(k)
+                        .expect("every K has an entry") += iou;
+                    best = best.max(iou);
+                }
+                scored.frames += 1;
+                scored.mean_iou += best;
+                scored.covered += f64::from(u8::from(best >= args.threshold));
+                scored.mean_patch_ceiling += ceiling;
+                scored.ceiling_covered += f64::from(u8::from(ceiling >= args.threshold));
+                scored.mean_object_pixels += mask.iter().filter(|&&m| m).count() as f64;
+            }
+        }
+        let n = scored.frames.max(1) as f64;
+        for v in [
+            &mut scored.covered,
+            &mut scored.mean_iou,
+            &mut scored.mean_patch_ceiling,
+            &mut scored.ceiling_covered,
+            &mut scored.mean_object_pixels,
+        ] {
+            *v /= n;
+        }
+        for v in scored.mean_iou_per_k.values_mut() {
+            *v /= n;
+        }
+        report.push(scored);
+    }
+    let summary = serde_json::json!({
+        "encoder": encoder.identity().label,
+        "image_size": args.size,
+        "patch_size": patch,
+        "episodes_per_task": args.episodes,
+        "seed": args.seed,
+        "every": args.every,
+        "k": args.k,
+        "iters": args.iters,
+        "kmeans_seed": args.kmeans_seed,
+        "threshold": args.threshold,
+        "tasks": report,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+        return Ok(());
+    }
+    println!(
+        "object-mask IoU of the best K-means cluster (K in {:?}) per frame, {} ({}px frames, patch {patch}); episodes from seed {}",
+        args.k,
+        encoder.identity().label,
+        args.size,
+        args.seed
+    );
+    println!(
+        "{:<14} {:>6} {:>8} {:>9} {:>9} {:>12} {:>14} {:>9}",
+        "task",
+        "frames",
+        "skipped",
+        "covered",
+        "mean IoU",
+        "patch ceil.",
+        "ceil. covered",
+        "obj. px"
+    );
+    for t in &report {
+        println!(
+            "{:<14} {:>6} {:>8} {:>8.1}% {:>9.3} {:>12.3} {:>13.1}% {:>9.1}",
+            t.task,
+            t.frames,
+            t.skipped,
+            100.0 * t.covered,
+            t.mean_iou,
+            t.mean_patch_ceiling,
+            100.0 * t.ceiling_covered,
+            t.mean_object_pixels
+        );
+    }
+    Ok(())
 }

@@ -9,8 +9,9 @@
 //!
 //! [`ridge`] is the estimator on plain arrays (dual form, one eigendecomposition for every λ);
 //! [`probe`](mod@probe) joins a LeRobot dataset that records `observation.environment_state` with a
-//! latent cache made from it. What it does not do: encode images, or train anything that a
-//! policy uses.
+//! latent cache made from it; [`masks`] scores K-means clusters of a frame's patches against
+//! the object's pixel mask (IoU), beside the patch grid's own ceiling. What it does not do:
+//! encode images, or train anything that a policy uses.
 //!
 //! # Example
 //!
@@ -26,6 +27,7 @@
 //! assert_eq!(fit.lambda, 1e-6);
 //! ```
 
+pub mod masks;
 pub mod probe;
 pub mod ridge;
 

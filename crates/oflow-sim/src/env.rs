@@ -7,7 +7,7 @@ use crate::perturb::{
     Perturbation, PerturbationKind, ViewParams, perturb_instruction, perturb_robot, sample_view,
 };
 use crate::physics::Physics;
-use crate::render::{Frame, Image, render};
+use crate::render::{Frame, Image, render, render_target_mask};
 use crate::scene::{ObjectState, Privileged, SceneSpec, dist, perturb_layout, sample_scene};
 use crate::task::Task;
 use crate::{DEFAULT_IMAGE_SIZE, ENV_STATE_DIM, STATE_DIM};
@@ -221,6 +221,11 @@ impl Env {
 
     /// Render the current frame.
     pub fn render(&self) -> Image {
+        render(&self.frame(), self.config.image_size)
+    }
+
+    /// What the renderer draws of the current state.
+    fn frame(&self) -> Frame<'_> {
         let objects = (0..self.physics.object_count())
             .map(|i| {
                 let p = self.physics.object_pos(i);
@@ -229,7 +234,7 @@ impl Env {
             })
             .collect();
         let p = self.physics.gripper_pos;
-        let frame = Frame {
+        Frame {
             scene: &self.scene,
             view: &self.view,
             gripper_pos: [p.x, p.y],
@@ -241,8 +246,16 @@ impl Env {
                 // One stream per (seed, step): distinct for every pair.
                 stream(self.config.seed, STREAM_SENSOR + 16 * u64::from(self.step)).next_u64()
             },
-        };
-        render(&frame, self.config.image_size)
+        }
+    }
+
+    /// Which pixels of [`Self::render`]'s frame show the task's target: the named object (the
+    /// manipulated block or ball), or in `reach` the named marker. Row-major, one entry per
+    /// pixel of the `image_size`×`image_size` frame: the shape where it covers at least half
+    /// a pixel, without its motion streak, less what the gripper hides. For measuring what
+    /// an encoder's patches separate (object masks), not for policies.
+    pub fn target_mask(&self) -> Vec<bool> {
+        render_target_mask(&self.frame(), self.config.image_size)
     }
 
     /// Image, state and instruction.

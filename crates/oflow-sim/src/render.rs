@@ -251,6 +251,48 @@ pub(crate) fn render(frame: &Frame<'_>, size: u32) -> Image {
     }
 }
 
+/// The pixels of the task's target (its named object, or in `reach` its marker) that the
+/// camera sees: the shape as [`render`] fills it (coverage at least one half, without the
+/// motion streak), less what the gripper, drawn above it, hides. Row-major, `size`×`size`;
+/// all false when the task has no target or the object has left the scene.
+pub(crate) fn render_target_mask(frame: &Frame<'_>, size: u32) -> Vec<bool> {
+    let mut shape = Pixmap::new(size, size).expect("non-zero image size");
+    let t = world_transform(size as f32, frame.view);
+    let white = paint([255, 255, 255], 255);
+    let scene = frame.scene;
+    let target = match (scene.target_object, scene.target_marker) {
+        (Some(i), _) => frame
+            .objects
+            .get(i)
+            .filter(|(_, _, visible)| *visible)
+            .map(|(p, _, _)| (*p, scene.objects[i].shape, scene.objects[i].radius())),
+        (None, Some(i)) => scene
+            .markers
+            .get(i)
+            .map(|(_, p)| (*p, ObjectShape::Ball, MARKER_RADIUS)),
+        (None, None) => None,
+    };
+    let Some((p, kind, radius)) = target else {
+        return vec![false; (size * size) as usize];
+    };
+    match kind {
+        ObjectShape::Block => shape.fill_rect(rect(p[0], p[1], radius, radius), &white, t, None),
+        ObjectShape::Ball => {
+            if let Some(path) = PathBuilder::from_circle(p[0], p[1], radius) {
+                shape.fill_path(&path, &white, FillRule::Winding, t, None);
+            }
+        }
+    }
+    let mut gripper = Pixmap::new(size, size).expect("non-zero image size");
+    draw_gripper(&mut gripper, t, frame.gripper_pos, frame.opening);
+    shape
+        .data()
+        .chunks_exact(4)
+        .zip(gripper.data().chunks_exact(4))
+        .map(|(s, g)| s[3] >= 128 && g[3] < 128)
+        .collect()
+}
+
 fn draw_gripper(pixmap: &mut Pixmap, t: Transform, pos: [f32; 2], opening: f32) {
     let dark = paint([55, 55, 65], 255);
     let gap = 0.012 + 0.03 * opening.clamp(0.0, 1.0);

@@ -246,3 +246,62 @@ fn injected_noise_changes_what_is_executed_not_what_is_recorded() {
         );
     }
 }
+
+#[test]
+fn target_mask_covers_the_named_object_and_loses_what_the_gripper_hides() {
+    let size = 112u32;
+    for task in Task::ALL {
+        let config = EnvConfig::new(task, 5).with_image_size(size);
+        let mut env = Env::new(config.clone()).unwrap();
+        let mut expert = Expert::new(&config);
+        let p = env.privileged();
+        let (target, area) = match p.target_object {
+            // Blocks are 0.07 m squares, balls 0.03 m in radius (1 m = `size` px).
+            Some(i) if task == Task::Handover => {
+                (p.objects[i].pos, std::f32::consts::PI * 3.36f32.powi(2))
+            }
+            Some(i) => (p.objects[i].pos, 7.84f32.powi(2)),
+            // reach: the named marker, 0.03 m in radius.
+            None => (p.goal.unwrap(), std::f32::consts::PI * 3.36f32.powi(2)),
+        };
+        let mask = env.target_mask();
+        assert_eq!(mask.len(), (size * size) as usize);
+        let on: Vec<(f32, f32)> = (0..mask.len())
+            .filter(|&i| mask[i])
+            .map(|i| {
+                (
+                    (i as u32 % size) as f32 + 0.5,
+                    (i as u32 / size) as f32 + 0.5,
+                )
+            })
+            .collect();
+        let n = on.len() as f32;
+        assert!(
+            (n - area).abs() < 0.35 * area,
+            "{task}: {n} mask pixels, expected about {area:.0}"
+        );
+        // The mask sits where the object is (image y grows downward).
+        let cx = on.iter().map(|p| p.0).sum::<f32>() / n;
+        let cy = on.iter().map(|p| p.1).sum::<f32>() / n;
+        let (ex, ey) = (target[0] * size as f32, (1.0 - target[1]) * size as f32);
+        assert!(
+            (cx - ex).abs() < 1.5 && (cy - ey).abs() < 1.5,
+            "{task}: mask centered at ({cx:.1}, {cy:.1}), the target at ({ex:.1}, {ey:.1})"
+        );
+        // Once held, the gripper's fingers cover part of it.
+        let mut held = None;
+        while !env.done() && held.is_none() {
+            let action = expert.act(&env);
+            env.step(action).unwrap();
+            if env.privileged().held.is_some() {
+                held = Some(env.target_mask().iter().filter(|&&m| m).count());
+            }
+        }
+        if let Some(visible) = held {
+            assert!(
+                (visible as f32) < 0.9 * n,
+                "{task}: {visible} pixels visible in the gripper, {n} before"
+            );
+        }
+    }
+}

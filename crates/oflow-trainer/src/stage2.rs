@@ -874,14 +874,29 @@ pub fn train_policy(
     if let Some(init) = &options.init {
         // Provenance of a continued policy: what it started from, and that file's training.
         let header = checkpoint::read_header(init)?;
-        let steps = |key: &str| -> u64 {
-            header
-                .metadata
-                .get(key)
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0)
+        // A file without provenance (no key) counts as 0 steps; a malformed count is refused,
+        // since it would silently restart the cumulative count recorded in the new policy.
+        let steps = |key: &str| -> Result<u64, TrainError> {
+            match header.metadata.get(key) {
+                None => Ok(0),
+                Some(v) => v.trim().parse().map_err(|_| {
+                    TrainError::Config(format!(
+                        "--init {}: metadata {key} is {v:?}, expected a non-negative integer step count",
+                        init.display()
+                    ))
+                }),
+            }
         };
-        let prior = steps(checkpoint::KEY_STEP) + steps(checkpoint::KEY_INIT_STEPS);
+        let prior = steps(checkpoint::KEY_STEP)?
+            .checked_add(steps(checkpoint::KEY_INIT_STEPS)?)
+            .ok_or_else(|| {
+                TrainError::Config(format!(
+                    "--init {}: metadata {} + {} overflows a 64-bit step count",
+                    init.display(),
+                    checkpoint::KEY_STEP,
+                    checkpoint::KEY_INIT_STEPS
+                ))
+            })?;
         metadata.insert(checkpoint::KEY_INIT_SHA256.into(), sha256_file(init)?);
         metadata.insert(checkpoint::KEY_INIT_STEPS.into(), prior.to_string());
     }

@@ -234,6 +234,21 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
     }
 }
 
+/// A safetensors file's bytes with one `__metadata__` entry set to `value`.
+fn with_metadata(bytes: &[u8], key: &str, value: &str) -> Vec<u8> {
+    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).unwrap();
+    header["__metadata__"][key] = serde_json::Value::String(value.to_string());
+    let mut text = serde_json::to_vec(&header).unwrap();
+    while !text.len().is_multiple_of(8) {
+        text.push(b' ');
+    }
+    let mut out = (text.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&bytes[8 + len..]);
+    out
+}
+
 /// [`train`] started from the policy `init` (`--init`).
 fn train_from(
     dir: &Path,
@@ -538,6 +553,29 @@ fn fine_tuning_from_plain_starts_exactly_where_plain_ended() {
         )
     );
     assert_eq!(base_meta.get(checkpoint::KEY_INIT_STEPS), None);
+    // A malformed step count in the init's provenance is refused by key and value, not
+    // silently counted as 0.
+    let bad_step = tmp.path().join("bad-step.safetensors");
+    std::fs::write(
+        &bad_step,
+        with_metadata(
+            &std::fs::read(&plain_file).unwrap(),
+            checkpoint::KEY_STEP,
+            "12x",
+        ),
+    )
+    .unwrap();
+    let err = train_from(tmp.path(), 0, &more_words, "bad-step", &bad_step)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("bad-step.safetensors")
+            && err.contains(checkpoint::KEY_STEP)
+            && err.contains("\"12x\"")
+            && err.contains("non-negative integer"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("bad-step").join(POLICY_FILE).exists());
     // It may not shrink: the base learned to read the words beyond the shorter window.
     let err = train_from(
         tmp.path(),

@@ -58,19 +58,19 @@ fn patch_shape(
     Ok([height / rows, width / cols])
 }
 
-/// Object pixels inside each patch, row-major over the grid.
+/// Object pixels inside each patch, row-major over the grid, and the patch's pixel shape.
 fn covered_per_patch(
     grid: [usize; 2],
     mask: &[bool],
     view: [usize; 2],
-) -> Result<Vec<usize>, ProbeError> {
+) -> Result<(Vec<usize>, [usize; 2]), ProbeError> {
     let [ph, pw] = patch_shape(grid, view, mask.len())?;
     let mut covered = vec![0usize; grid[0] * grid[1]];
     for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
         let (y, x) = (i / view[1], i % view[1]);
         covered[(y / ph) * grid[1] + x / pw] += 1;
     }
-    Ok(covered)
+    Ok((covered, [ph, pw]))
 }
 
 /// The cluster whose patches overlap `mask` best, and that overlap's IoU; `None` when the
@@ -94,12 +94,11 @@ pub fn best_cluster_iou(
             grid[0] * grid[1]
         )));
     }
-    let covered = covered_per_patch(grid, mask, view)?;
+    let (covered, [ph, pw]) = covered_per_patch(grid, mask, view)?;
     let object: usize = covered.iter().sum();
     if object == 0 {
         return Ok(None);
     }
-    let [ph, pw] = patch_shape(grid, view, mask.len())?;
     let clusters = assignments.iter().max().map_or(0, |m| m + 1);
     let (mut inter, mut area) = (vec![0usize; clusters], vec![0usize; clusters]);
     for (&c, &n) in assignments.iter().zip(&covered) {
@@ -128,8 +127,7 @@ pub fn patch_ceiling_iou(
     mask: &[bool],
     view: [usize; 2],
 ) -> Result<Option<f64>, ProbeError> {
-    let [ph, pw] = patch_shape(grid, view, mask.len())?;
-    let mut covered = covered_per_patch(grid, mask, view)?;
+    let (mut covered, [ph, pw]) = covered_per_patch(grid, mask, view)?;
     let object: usize = covered.iter().sum();
     if object == 0 {
         return Ok(None);

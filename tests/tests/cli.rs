@@ -987,3 +987,75 @@ fn probe_reads_the_simulators_environment_state_and_refuses_data_without_it() {
     ]);
     assert!(line.contains("observation.environment_state"), "{line}");
 }
+
+/// `--inject-tasks` confines the injected noise to the tasks it names: the other tasks'
+/// episodes are byte-identical to a clean collection of the same seeds, the named task's are
+/// not, the dataset records which tasks were injected, and a task that is not collected is
+/// refused by name.
+#[test]
+fn injection_applies_only_to_the_tasks_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let collect = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "sim",
+            "collect",
+            "--task",
+            "pick-place,handover",
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+            "--size",
+            "32",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        ok_json(&args);
+        out
+    };
+    let clean = collect("clean", &[]);
+    let injected = collect(
+        "injected",
+        &["--inject-grip-slip", "0.5", "--inject-tasks", "handover"],
+    );
+    // Episodes 0-1 are pick-place, 2-3 handover (tasks in the order given).
+    let episode = |root: &std::path::Path, k: usize| {
+        std::fs::read(root.join(format!("data/chunk-000/episode_{k:06}.parquet"))).unwrap()
+    };
+    for k in 0..2 {
+        assert!(
+            episode(&clean, k) == episode(&injected, k),
+            "pick-place episode {k} changed"
+        );
+    }
+    assert!(
+        (2..4).any(|k| episode(&clean, k) != episode(&injected, k)),
+        "the handover episodes got no injected slip"
+    );
+    let meta: Value =
+        serde_json::from_slice(&std::fs::read(injected.join("meta/oflow_sim.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["injection"]["tasks"], serde_json::json!(["handover"]));
+    let err = err_line(&[
+        "sim",
+        "collect",
+        "--task",
+        "handover",
+        "--episodes",
+        "1",
+        "--inject-grip-slip",
+        "0.5",
+        "--inject-tasks",
+        "reach",
+        "--out",
+        dir.path().join("refused").to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("--inject-tasks names reach") && err.contains("--task handover"),
+        "{err}"
+    );
+    assert!(!dir.path().join("refused").exists());
+}

@@ -232,6 +232,48 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
         wins.iter().filter(|w| w.as_bool().unwrap()).count() as u64,
         reach["successes"].as_u64().unwrap()
     );
+    // How each episode failed: per-episode milestones beside the outcomes, and counts over
+    // the failed episodes that agree with them. A tiny policy may fail every episode, so
+    // only the bookkeeping is checked, not what it reached.
+    for (name, task) in report["tasks"].as_object().unwrap() {
+        let outcomes = task["outcomes"].as_array().unwrap();
+        let failed: Vec<usize> = (0..outcomes.len())
+            .filter(|&k| !outcomes[k].as_bool().unwrap())
+            .collect();
+        let f = &task["failures"];
+        assert_eq!(
+            f["episodes"].as_u64().unwrap() as usize,
+            failed.len(),
+            "{name}: {f}"
+        );
+        for key in ["target_held", "target_lost"] {
+            let per_episode = task[key].as_array().unwrap();
+            assert_eq!(per_episode.len(), outcomes.len(), "{name}: {key}");
+            let among_failed = failed
+                .iter()
+                .filter(|&&k| per_episode[k].as_bool().unwrap())
+                .count();
+            assert_eq!(
+                f[key].as_u64().unwrap() as usize,
+                among_failed,
+                "{name}: {key}"
+            );
+        }
+        let closest = task["closest_to_goal"].as_array().unwrap();
+        let still = task["longest_still_hold"].as_array().unwrap();
+        let start = task["start_to_goal"].as_array().unwrap();
+        let n = outcomes.len();
+        assert_eq!((closest.len(), still.len(), start.len()), (n, n, n));
+        // `reach` always measures the gripper against its marker; nothing here holds still.
+        if name == "reach" {
+            assert!(
+                closest.iter().all(|d| d.as_f64().unwrap() >= 0.0),
+                "{closest:?}"
+            );
+            assert!(start.iter().all(|d| d.as_f64().unwrap() > 0.0), "{start:?}");
+            assert!(still.iter().all(|s| s.as_u64() == Some(0)), "{still:?}");
+        }
+    }
 
     // Open-loop error on the recorded demonstrations.
     let data = dir.join("foresight/data");

@@ -782,10 +782,13 @@ fn task_table(v: &Value) -> Value {
     let mut tasks = serde_json::Map::new();
     for t in TASKS {
         let r = &v["tasks"][t];
-        tasks.insert(
-            t.into(),
-            json!({"success": r["success"], "ci95": r["ci95"], "episodes": r["episodes"]}),
-        );
+        let mut entry =
+            json!({"success": r["success"], "ci95": r["ci95"], "episodes": r["episodes"]});
+        // Evaluations from before the milestones existed have none.
+        if let Some(f) = failure_summary(r) {
+            entry["failures"] = f;
+        }
+        tasks.insert(t.into(), entry);
     }
     let mean = TASKS
         .iter()
@@ -793,6 +796,91 @@ fn task_table(v: &Value) -> Value {
         .sum::<f64>()
         / TASKS.len() as f64;
     json!({"tasks": tasks, "mean": mean})
+}
+
+/// An object that never came this much closer to its goal (m) was not moved toward it.
+const STALLED_M: f64 = 0.02;
+
+/// How one task's failed episodes failed, from the per-episode milestones of an `oflow eval
+/// --json` task entry: how many held the object, lost it, closed more than once, and the
+/// median distance of their closest grasp (a grasp needs 0.045 m).
+fn failure_summary(r: &Value) -> Option<Value> {
+    let outcomes = r["outcomes"].as_array()?;
+    let attempts = r["grasp_attempts"].as_array()?;
+    let closest = r["closest_grasp"].as_array()?;
+    let failed: Vec<usize> = (0..outcomes.len())
+        .filter(|&k| outcomes[k].as_bool() == Some(false))
+        .collect();
+    let mut distances: Vec<f64> = failed
+        .iter()
+        .filter_map(|&k| closest.get(k)?.as_f64())
+        .collect();
+    distances.sort_by(f64::total_cmp);
+    let median = match distances.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(distances[n / 2]),
+        n => Some(0.5 * (distances[n / 2 - 1] + distances[n / 2])),
+    };
+    let retried = failed
+        .iter()
+        .filter(|&&k| attempts.get(k).and_then(Value::as_u64).unwrap_or(0) > 1)
+        .count();
+    // Episodes whose object (in `reach`, gripper) never came 2 cm closer to its goal than it
+    // started: it was not moved toward it at all.
+    let stalled = failed
+        .iter()
+        .filter(|&&k| {
+            let closest = r["closest_to_goal"][k].as_f64();
+            let start = r["start_to_goal"][k].as_f64();
+            matches!((closest, start), (Some(c), Some(s)) if c > s - STALLED_M)
+        })
+        .count();
+    Some(json!({
+        "episodes": failed.len(),
+        "target_held": r["failures"]["target_held"],
+        "target_lost": r["failures"]["target_lost"],
+        "retried": retried,
+        "closest_grasp_median": median,
+        "stalled": stalled,
+    }))
+}
+
+/// The report's table of how each variant's failed episodes failed (absent when the
+/// evaluations predate the milestones).
+fn failures_section(results: &Value) -> String {
+    let mut rows = String::new();
+    for v in VARIANTS {
+        for t in TASKS {
+            let f = &results["variants"][v]["tasks"][t]["failures"];
+            let Some(n) = f["episodes"].as_u64() else {
+                return String::new();
+            };
+            if n == 0 {
+                continue;
+            }
+            rows.push_str(&format!(
+                "| {v} | {t} | {n} | {} | {} | {} | {} | {} |\n",
+                f["target_held"],
+                f["target_lost"],
+                f["stalled"],
+                f["retried"],
+                f["closest_grasp_median"]
+                    .as_f64()
+                    .map_or("–".into(), |d| format!("{d:.3}")),
+            ));
+        }
+    }
+    format!(
+        "\n## How the episodes failed\n\n\
+         Per variant and task, the failed episodes: how many ever held the object, lost it off \
+         the table, never brought it (in reach, the gripper) 2 cm closer to its goal than it \
+         started (stalled), or closed the gripper more than once (retried), and the median \
+         distance (m) between the gripper and the object at their closest grasp attempt (a \
+         grasp needs 0.045). In `push` the gripper closes once to push, so its grasp distance \
+         is not a miss.\n\n\
+         | variant | task | failed | held | lost | stalled | retried | closest grasp (m) |\n\
+         |---|---|---|---|---|---|---|---|\n{rows}"
+    )
 }
 
 pub(crate) fn pct(v: &Value) -> String {
@@ -1315,6 +1403,7 @@ fn report(
             "\n{ROBUSTNESS_EPISODES} episodes per task and perturbation at strength 1.\n"
         ));
     }
+    md.push_str(&failures_section(&results));
     md.push_str(&probe_section(&read_json(&dir.join("probe.json"))?));
     // Folders made before the mask check have no masks.json.
     let masks = dir.join("masks.json");
@@ -1573,8 +1662,14 @@ mod tests {
             let tasks: serde_json::Map<String, Value> = TASKS
                 .iter()
                 .map(|t| {
+                    let lost = wins.iter().filter(|w| !**w).count().min(1);
                     let r = json!({"success": ok as f64 / 4.0, "ci95": [0.1, 0.9], "episodes": 4,
-                                   "seeds": seeds, "outcomes": wins});
+                                   "seeds": seeds, "outcomes": wins,
+                                   "failures": {"episodes": 4 - ok, "target_held": 0, "target_lost": lost},
+                                   "grasp_attempts": [1, 2, 1, 3],
+                                   "closest_grasp": [0.01, 0.06, null, 0.08],
+                                   "start_to_goal": [0.3, 0.3, 0.3, 0.3],
+                                   "closest_to_goal": [0.29, 0.1, 0.29, 0.2]});
                     (t.to_string(), r)
                 })
                 .collect();
@@ -1650,6 +1745,12 @@ mod tests {
             "## Object masks against K-means clusters (pixel-patch)",
             "(K in 2, 4, 8)",
             "| push | 120 | 25 % | 0.31 | 50 % | 0.42 | 61 |",
+            // no-foresight failed episodes 1-3: retried twice (2 and 3 attempts), closest
+            // grasps 0.06 and 0.08 (episode 2 made none), episode 2 alone stalled (0.29 from
+            // 0.3); plain failed 0 (stalled) and 3, closest grasps 0.01 and 0.08.
+            "| no-foresight | handover | 3 | 0 | 1 | 1 | 2 | 0.070 |",
+            "| plain | reach | 2 | 0 | 1 | 1 | 1 | 0.045 |",
+            "## How the episodes failed",
             "`plain` ≥ 80 % mean",
             "trained for 123 steps in all on 600 demonstrations per task",
             "in 1.3 min",

@@ -38,8 +38,8 @@ pub struct SimSource {
     pub injection: InjectionSection,
 }
 
-/// `[data.sim] injection = { motion_std, grip_slip }`: see `oflow_sim::Injection`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+/// `[data.sim] injection = { motion_std, grip_slip, tasks }`: see `oflow_sim::Injection`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct InjectionSection {
     /// Gaussian noise on every executed motion.
@@ -48,10 +48,13 @@ pub struct InjectionSection {
     /// Per-step probability of a premature close near the target.
     #[serde(default)]
     pub grip_slip: f32,
+    /// The tasks whose demonstrations get the noise (default: every task of `tasks`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<Vec<String>>,
 }
 
-impl From<InjectionSection> for oflow_sim::Injection {
-    fn from(s: InjectionSection) -> Self {
+impl From<&InjectionSection> for oflow_sim::Injection {
+    fn from(s: &InjectionSection) -> Self {
         Self {
             motion_std: s.motion_std,
             grip_slip: s.grip_slip,
@@ -239,9 +242,29 @@ fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
     tasks.dedup();
     // Datasets from before injection existed were collected without it.
     let recorded = &meta["injection"];
+    // Before the injection named its tasks it applied to every task collected.
+    let injected_tasks = recorded["tasks"].as_array().map_or_else(
+        || tasks.clone(),
+        |names| {
+            names
+                .iter()
+                .filter_map(|t| t.as_str().map(str::to_string))
+                .collect()
+        },
+    );
     let injection = InjectionSection {
         motion_std: recorded["motion_std"].as_f64().unwrap_or(0.0) as f32,
         grip_slip: recorded["grip_slip"].as_f64().unwrap_or(0.0) as f32,
+        tasks: Some(injected_tasks),
+    };
+    let wanted_injection = InjectionSection {
+        tasks: Some(
+            sim.injection
+                .tasks
+                .clone()
+                .unwrap_or_else(|| sim.tasks.clone()),
+        ),
+        ..sim.injection.clone()
     };
     let found = (
         meta["image_size"].as_u64(),
@@ -253,7 +276,7 @@ fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
         Some(sim.image_size as u64),
         sim.tasks.len() * sim.episodes,
         sim.tasks.clone(),
-        sim.injection,
+        wanted_injection,
     );
     if found != wanted {
         bail!(
@@ -261,11 +284,11 @@ fn check_sim_provenance(dir: &Path, sim: &SimSource) -> Result<()> {
             dir.display(),
             found.1,
             found.0.map_or("unknown".to_string(), |s| s.to_string()),
-            injection,
+            found.3,
             sim.tasks,
             wanted.1,
             sim.image_size,
-            sim.injection
+            wanted.3
         );
     }
     Ok(())
@@ -283,12 +306,24 @@ pub(crate) fn collect_or_reuse(dir: &Path, sim: &SimSource) -> Result<PathBuf> {
             .iter()
             .map(|t| t.parse())
             .collect::<Result<Vec<oflow_sim::Task>, _>>()?;
+        let inject_tasks = sim
+            .injection
+            .tasks
+            .as_ref()
+            .map(|names| {
+                names
+                    .iter()
+                    .map(|t| t.parse())
+                    .collect::<Result<Vec<oflow_sim::Task>, _>>()
+            })
+            .transpose()?;
         let c = crate::sim_cmd::collect_dataset(
             &tasks,
             sim.episodes,
             sim.seed,
             sim.image_size,
-            sim.injection.into(),
+            (&sim.injection).into(),
+            inject_tasks.as_deref(),
             dir,
             false,
         )?;
@@ -813,4 +848,56 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{InjectionSection, SimSource, check_sim_provenance};
+
+    fn sim(tasks: &[&str], grip_slip: f32, injected: Option<&[&str]>) -> SimSource {
+        SimSource {
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+            episodes: 1,
+            seed: 0,
+            image_size: 112,
+            injection: InjectionSection {
+                motion_std: 0.0,
+                grip_slip,
+                tasks: injected.map(|t| t.iter().map(|t| t.to_string()).collect()),
+            },
+        }
+    }
+
+    /// A collected folder is reused only with the injection it was collected with, the
+    /// injected tasks included; a folder from before injection named its tasks injected every
+    /// task.
+    #[test]
+    fn a_sim_dataset_is_reused_only_with_its_injected_tasks() {
+        let dir = std::env::temp_dir().join(format!("oflow-provenance-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("meta")).unwrap();
+        let write = |injection: serde_json::Value| {
+            let meta = serde_json::json!({
+                "image_size": 112,
+                "injection": injection,
+                "episodes": [{"task": "pick-place"}, {"task": "handover"}],
+            });
+            std::fs::write(dir.join("meta/oflow_sim.json"), meta.to_string()).unwrap();
+        };
+        let both = ["pick-place", "handover"];
+        write(serde_json::json!({"motion_std": 0.0, "grip_slip": 0.2, "tasks": ["handover"]}));
+        check_sim_provenance(&dir, &sim(&both, 0.2, Some(&["handover"]))).unwrap();
+        let err = check_sim_provenance(&dir, &sim(&both, 0.2, None))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("\"handover\"") && err.contains("delete it"),
+            "{err}"
+        );
+        // Older folders: no `tasks`, so every collected task was injected.
+        write(serde_json::json!({"motion_std": 0.0, "grip_slip": 0.2}));
+        check_sim_provenance(&dir, &sim(&both, 0.2, None)).unwrap();
+        check_sim_provenance(&dir, &sim(&both, 0.2, Some(&both))).unwrap();
+        assert!(check_sim_provenance(&dir, &sim(&both, 0.2, Some(&["handover"]))).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

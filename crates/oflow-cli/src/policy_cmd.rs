@@ -635,11 +635,34 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         // compared episode by episode (paired statistics).
         let outcomes: Vec<bool> = envs.iter().map(|e| e.success()).collect();
         let seeds: Vec<u64> = configs.iter().map(|c| c.seed).collect();
+        // How each episode failed, per episode and counted over the failures: whether the
+        // object was ever held, lost, or brought near its goal.
+        let milestones: Vec<oflow_sim::Milestones> = envs.iter().map(|e| e.milestones()).collect();
+        let failed = || {
+            milestones
+                .iter()
+                .zip(&outcomes)
+                .filter(|(_, ok)| !**ok)
+                .map(|(m, _)| m)
+        };
+        let failures = json!({
+            "episodes": n - ok,
+            "target_held": failed().filter(|m| m.target_held).count(),
+            "target_lost": failed().filter(|m| m.target_lost).count(),
+        });
         per_task.insert(
             task.name().into(),
             json!({"success": rate, "ci95": [lo, hi], "episodes": n, "successes": ok,
                    "mean_steps": steps as f64 / n.max(1) as f64,
-                   "seeds": seeds, "outcomes": outcomes}),
+                   "seeds": seeds, "outcomes": outcomes,
+                   "failures": failures,
+                   "target_held": milestones.iter().map(|m| m.target_held).collect::<Vec<_>>(),
+                   "target_lost": milestones.iter().map(|m| m.target_lost).collect::<Vec<_>>(),
+                   "longest_still_hold": milestones.iter().map(|m| m.longest_still_hold).collect::<Vec<_>>(),
+                   "grasp_attempts": milestones.iter().map(|m| m.grasp_attempts).collect::<Vec<_>>(),
+                   "closest_grasp": milestones.iter().map(|m| m.closest_grasp).collect::<Vec<_>>(),
+                   "closest_to_goal": milestones.iter().map(|m| m.closest_to_goal).collect::<Vec<_>>(),
+                   "start_to_goal": milestones.iter().map(|m| m.start_to_goal).collect::<Vec<_>>()}),
         );
         total += n;
         total_ok += ok;

@@ -80,6 +80,10 @@ pub struct CollectArgs {
     /// closing the gripper against the expert's will for 1-3 steps (0: off).
     #[arg(long, default_value_t = 0.0)]
     inject_grip_slip: f32,
+    /// The tasks whose demonstrations get the injected noise, comma-separated (default: every
+    /// collected task); the others are recorded clean.
+    #[arg(long, value_name = "TASKS")]
+    inject_tasks: Option<String>,
     /// Print a JSON summary to stdout.
     #[arg(long)]
     json: bool,
@@ -190,19 +194,29 @@ pub struct Collected {
 }
 
 /// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
-/// LeRobot v2.1 dataset at `out`, with `injection`'s recovery noise in the executed actions.
+/// LeRobot v2.1 dataset at `out`, with `injection`'s recovery noise in the executed actions of
+/// the tasks in `inject_tasks` (every task when `None`).
+#[allow(clippy::too_many_arguments)]
 pub fn collect_dataset(
     tasks: &[Task],
     episodes: usize,
     seed: u64,
     size: u32,
     injection: Injection,
+    inject_tasks: Option<&[Task]>,
     out: &Path,
     overwrite: bool,
 ) -> Result<Collected> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if let Some(extra) = inject_tasks.and_then(|only| only.iter().find(|t| !tasks.contains(t))) {
+        bail!(
+            "--inject-tasks names {extra}, which is not collected (--task {})",
+            tasks.iter().map(|t| t.name()).collect::<Vec<_>>().join(",")
+        );
+    }
+    let injected = |task: &Task| inject_tasks.is_none_or(|only| only.contains(task));
     let probability = 0.0..=1.0;
     let valid = injection.motion_std >= 0.0
         && injection.motion_std.is_finite()
@@ -233,6 +247,11 @@ pub fn collect_dataset(
     let mut frames_written = 0usize;
     let mut skipped: Vec<serde_json::Value> = Vec::new();
     for task in tasks {
+        let injection = if injected(task) {
+            injection
+        } else {
+            Injection::default()
+        };
         let mut next_seed = seed;
         let mut recorded = 0;
         while recorded < episodes {
@@ -274,7 +293,8 @@ pub fn collect_dataset(
         "version": env!("CARGO_PKG_VERSION"),
         "image_size": size,
         "control_hz": CONTROL_HZ,
-        "injection": { "motion_std": injection.motion_std, "grip_slip": injection.grip_slip },
+        "injection": { "motion_std": injection.motion_std, "grip_slip": injection.grip_slip,
+                       "tasks": tasks.iter().filter(|t| injected(t)).map(|t| t.name()).collect::<Vec<_>>() },
         "state_names": STATE_NAMES,
         "action_names": ACTION_NAMES,
         "environment_state_names": ENV_STATE_NAMES,
@@ -297,6 +317,7 @@ pub fn collect_dataset(
 
 fn collect(args: CollectArgs) -> Result<()> {
     let tasks = parse_tasks(&args.task)?;
+    let inject_tasks = args.inject_tasks.as_deref().map(parse_tasks).transpose()?;
     let c = collect_dataset(
         &tasks,
         args.episodes,
@@ -306,6 +327,7 @@ fn collect(args: CollectArgs) -> Result<()> {
             motion_std: args.inject_motion_std,
             grip_slip: args.inject_grip_slip,
         },
+        inject_tasks.as_deref(),
         &args.out,
         args.overwrite,
     )?;

@@ -113,6 +113,33 @@ pub(crate) const STREAM_INJECTION: u64 = 5;
 /// Consecutive still steps while holding that count as a successful handover.
 const HANDOVER_STILL_STEPS: u32 = 5;
 
+/// What an episode reached on the way, whether or not it succeeded: the record that tells
+/// one failure from another (a grasp never made, a held ball never stilled, a block pushed
+/// off the table). Updated at every [`Env::step`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Milestones {
+    /// The task's object was held at the end of some step (grasping tasks; `push` and
+    /// `reach` never hold it).
+    pub target_held: bool,
+    /// The longest run of consecutive steps that ended holding the object below the
+    /// handover's speed limit (`handover` succeeds at 5).
+    pub longest_still_hold: u32,
+    /// The task's object left the table (fell off, or off a belt's end).
+    pub target_lost: bool,
+    /// Closings of the gripper that tried to grasp (an opening crossing the grasp opening).
+    pub grasp_attempts: u32,
+    /// The smallest distance (m) between the gripper and the task's object at any of those
+    /// closings (a grasp needs at most 0.045); `None` without an attempt or an object.
+    pub closest_grasp: Option<f32>,
+    /// The smallest distance (m) reached between what the predicate measures and the goal's
+    /// centre: the gripper and the named marker in `reach`, the object and its zone or bin
+    /// elsewhere; `None` in `handover`, which has no goal region.
+    pub closest_to_goal: Option<f32>,
+    /// The same distance at the episode's start: with `closest_to_goal` it tells an object
+    /// never brought closer from one pushed part of the way.
+    pub start_to_goal: Option<f32>,
+}
+
 /// One episode of one task.
 pub struct Env {
     config: EnvConfig,
@@ -123,6 +150,7 @@ pub struct Env {
     step: u32,
     success: bool,
     still_steps: u32,
+    milestones: Milestones,
 }
 
 impl Env {
@@ -153,7 +181,7 @@ impl Env {
         }
         let view = sample_view(config.perturbation, &mut rng);
         let physics = Physics::new(&scene);
-        Ok(Self {
+        let mut env = Self {
             config,
             scene,
             physics,
@@ -162,7 +190,15 @@ impl Env {
             step: 0,
             success: false,
             still_steps: 0,
-        })
+            milestones: Milestones::default(),
+        };
+        env.milestones.start_to_goal = env.goal_distance();
+        Ok(env)
+    }
+
+    /// What this episode has reached so far (see [`Milestones`]).
+    pub fn milestones(&self) -> Milestones {
+        self.milestones
     }
 
     /// The config this episode was reset from.
@@ -282,14 +318,7 @@ impl Env {
                 }
             })
             .collect();
-        let goal = match self.config.task {
-            Task::Reach => self.scene.target_marker.map(|i| self.scene.markers[i].1),
-            Task::Push | Task::ConveyorPick => {
-                self.scene.target_zone.map(|i| self.scene.zones[i].center)
-            }
-            Task::PickPlace => self.scene.bin.map(|b| b.center),
-            Task::Handover => None,
-        };
+        let goal = self.goal_center();
         let p = self.physics.gripper_pos;
         let v = self.physics.gripper_vel;
         Privileged {
@@ -344,10 +373,56 @@ impl Env {
         self.physics.step(action.map(|a| a.clamp(-1.0, 1.0)));
         self.step += 1;
         self.success = self.evaluate_success();
+        self.update_milestones();
         Ok(StepOutcome {
             success: self.success,
             done: self.done(),
         })
+    }
+
+    fn update_milestones(&mut self) {
+        let target = self.scene.target_object;
+        let lost = self.target_lost();
+        let m = &mut self.milestones;
+        m.target_held |= target.is_some() && self.physics.held() == target;
+        m.longest_still_hold = m.longest_still_hold.max(self.still_steps);
+        m.target_lost |= lost;
+        if let Some(distances) = &self.physics.last_grasp_attempt {
+            m.grasp_attempts += 1;
+            if let Some(&d) = target.and_then(|i| distances.get(i)) {
+                m.closest_grasp = Some(m.closest_grasp.map_or(d, |c| c.min(d)));
+            }
+        }
+        if let Some(d) = self.goal_distance() {
+            let m = &mut self.milestones;
+            m.closest_to_goal = Some(m.closest_to_goal.map_or(d, |c| c.min(d)));
+        }
+    }
+
+    /// The distance (m) between what the task's predicate measures (the gripper in `reach`,
+    /// the object elsewhere, while it is on the table) and its goal's centre.
+    fn goal_distance(&self) -> Option<f32> {
+        let target = self.scene.target_object;
+        let measured = match self.config.task {
+            Task::Reach => Some([self.physics.gripper_pos.x, self.physics.gripper_pos.y]),
+            _ => target
+                .filter(|&i| !self.physics.is_removed(i))
+                .map(|i| self.physics.object_pos(i))
+                .map(|p| [p.x, p.y]),
+        };
+        Some(dist(measured?, self.goal_center()?))
+    }
+
+    /// The centre of the task's goal: the named marker, zone or bin (`handover` has none).
+    fn goal_center(&self) -> Option<[f32; 2]> {
+        match self.config.task {
+            Task::Reach => self.scene.target_marker.map(|i| self.scene.markers[i].1),
+            Task::Push | Task::ConveyorPick => {
+                self.scene.target_zone.map(|i| self.scene.zones[i].center)
+            }
+            Task::PickPlace => self.scene.bin.map(|b| b.center),
+            Task::Handover => None,
+        }
     }
 
     fn evaluate_success(&mut self) -> bool {

@@ -46,7 +46,7 @@ mod render;
 mod scene;
 mod task;
 
-pub use env::{Env, EnvConfig, Observation, SimError, StepOutcome};
+pub use env::{Env, EnvConfig, Milestones, Observation, SimError, StepOutcome};
 pub use expert::{Expert, Injection};
 pub use perturb::{Perturbation, PerturbationKind};
 pub use render::Image;

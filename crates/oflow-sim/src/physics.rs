@@ -36,6 +36,9 @@ pub(crate) struct Physics {
     pub gripper_vel: Vector,
     pub opening: f32,
     held: Option<(usize, Vector)>,
+    /// Each object's distance (m) from the gripper when the last step's closing tried to
+    /// grasp (`None` when the step made no attempt): what tells a grasp closed too far away.
+    pub last_grasp_attempt: Option<Vec<f32>>,
 }
 
 impl Physics {
@@ -105,6 +108,7 @@ impl Physics {
             gripper_vel: Vector::ZERO,
             opening: scene.gripper_opening,
             held: None,
+            last_grasp_attempt: None,
         };
         physics.update_gripper_collider();
         physics
@@ -142,6 +146,7 @@ impl Physics {
     pub fn step(&mut self, action: [f32; 3]) {
         let close = action[2] > 0.0;
         let previous_opening = self.opening;
+        self.last_grasp_attempt = None;
         self.opening = if close {
             (self.opening - OPENING_RATE).max(0.0)
         } else {
@@ -216,12 +221,14 @@ impl Physics {
     }
 
     fn try_grasp(&mut self) {
+        let distances: Vec<f32> = (0..self.objects.len())
+            .map(|i| (self.object_pos(i) - self.gripper_pos).length())
+            .collect();
         let mut best: Option<(usize, f32)> = None;
-        for i in 0..self.objects.len() {
+        for (i, &d) in distances.iter().enumerate() {
             if self.removed[i] {
                 continue;
             }
-            let d = (self.object_pos(i) - self.gripper_pos).length();
             if d <= GRASP_RADIUS && best.is_none_or(|(_, bd)| d < bd) {
                 best = Some((i, d));
             }
@@ -232,6 +239,7 @@ impl Physics {
             body.set_body_type(RigidBodyType::KinematicPositionBased, true);
             self.held = Some((i, offset));
         }
+        self.last_grasp_attempt = Some(distances);
     }
 
     fn release(&mut self) {

@@ -305,3 +305,109 @@ fn target_mask_covers_the_named_object_and_loses_what_the_gripper_hides() {
         }
     }
 }
+
+/// The milestones tell the failures apart: the expert holds what the grasping tasks name
+/// (and stills the handover ball for the predicate's five steps) and brings the measured
+/// point within its goal; a robot that never moves holds nothing, comes no closer than it
+/// started, and on the belt loses the block off the belt's end.
+#[test]
+fn milestones_record_what_an_episode_reached() {
+    let mut lost = [0usize; Task::ALL.len()];
+    for task in Task::ALL {
+        for seed in 0..3 {
+            let config = EnvConfig::new(task, seed);
+            let mut env = Env::new(config.clone()).unwrap();
+            let mut expert = Expert::new(&config);
+            while !env.done() {
+                let action = expert.act(&env);
+                env.step(action).unwrap();
+            }
+            assert!(env.success(), "{task} seed {seed}: the expert failed");
+            let m = env.milestones();
+            let grasps = matches!(task, Task::PickPlace | Task::ConveyorPick | Task::Handover);
+            assert_eq!(m.target_held, grasps, "{task} seed {seed}: {m:?}");
+            assert!(!m.target_lost, "{task} seed {seed}: {m:?}");
+            if grasps {
+                // The grasp that held it closed within the grasp radius.
+                assert!(m.grasp_attempts >= 1, "{task}: {m:?}");
+                assert!(m.closest_grasp.unwrap() <= 0.045, "{task}: {m:?}");
+            }
+            if task == Task::Handover {
+                assert!(m.longest_still_hold >= 5, "{m:?}");
+                assert_eq!((m.closest_to_goal, m.start_to_goal), (None, None));
+            } else {
+                assert_eq!(m.longest_still_hold, 0, "{task}: {m:?}");
+                // Inside the marker's radius, or inside the zone or bin (half-width 0.1 m at
+                // most, so within its diagonal).
+                let d = m.closest_to_goal.unwrap();
+                let limit = if task == Task::Reach {
+                    0.04
+                } else {
+                    0.1 * 2f32.sqrt()
+                };
+                assert!(d < limit, "{task} seed {seed}: closest {d} m");
+            }
+
+            let mut idle = Env::new(config).unwrap();
+            let p = idle.privileged();
+            let start = match task {
+                Task::Reach => Some(p.gripper_pos),
+                _ => p.target_object.map(|i| p.objects[i].pos),
+            };
+            while !idle.done() {
+                idle.step([0.0, 0.0, -1.0]).unwrap();
+            }
+            let m = idle.milestones();
+            assert!(!m.target_held && m.longest_still_hold == 0, "{task}: {m:?}");
+            assert_eq!(
+                (m.grasp_attempts, m.closest_grasp),
+                (0, None),
+                "{task}: {m:?}"
+            );
+            let end = idle.privileged();
+            let removed = end.target_object.is_some_and(|i| end.objects[i].removed);
+            assert_eq!(m.target_lost, removed, "{task} seed {seed}: {m:?}");
+            lost[task as usize] += usize::from(m.target_lost);
+            if let (Some(start), Some(goal), Some(closest)) = (start, p.goal, m.closest_to_goal) {
+                let d0 = ((start[0] - goal[0]).powi(2) + (start[1] - goal[1]).powi(2)).sqrt();
+                assert!(
+                    (m.start_to_goal.unwrap() - d0).abs() < 1e-6,
+                    "{task}: {m:?}"
+                );
+                // Nothing pushes a still object, so it comes no closer than it started, to
+                // the physics' resting jitter (the belt carries its block either way).
+                if task != Task::ConveyorPick {
+                    assert!(
+                        (closest - d0).abs() < 1e-3,
+                        "{task}: closest {closest}, start {d0}"
+                    );
+                }
+            } else {
+                assert!(matches!(task, Task::Handover), "{task}: {m:?}");
+            }
+        }
+    }
+    // Closing at once, with the ball still at the table's edge, is one attempt that misses
+    // by the ball's distance.
+    let mut env = Env::new(EnvConfig::new(Task::Handover, 0)).unwrap();
+    let p = env.privileged();
+    let ball = p.objects[p.target_object.unwrap()].pos;
+    let d0 = ((ball[0] - p.gripper_pos[0]).powi(2) + (ball[1] - p.gripper_pos[1]).powi(2)).sqrt();
+    for _ in 0..4 {
+        env.step([0.0, 0.0, 1.0]).unwrap();
+    }
+    let m = env.milestones();
+    assert_eq!(m.grasp_attempts, 1, "{m:?}");
+    let missed_by = m.closest_grasp.unwrap();
+    // The ball rolls toward the gripper for one step before the opening crosses.
+    assert!(
+        missed_by > 0.045 && missed_by < d0,
+        "missed by {missed_by}, started {d0} away"
+    );
+    assert!(!m.target_held);
+
+    // Only the belt carries a still block off the table.
+    let conveyor = Task::ConveyorPick as usize;
+    assert!(lost[conveyor] > 0, "{lost:?}");
+    assert_eq!(lost.iter().sum::<usize>(), lost[conveyor], "{lost:?}");
+}

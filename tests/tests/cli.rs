@@ -883,27 +883,21 @@ fn factorize_masks_scores_clusters_under_the_patch_ceiling() {
         let px = t["mean_object_pixels"].as_f64().unwrap();
         assert!((15.0..45.0).contains(&px), "{t}");
     }
-    let err = err_line(&[
-        "factorize",
-        "masks",
-        "--encoder",
-        encoder_s,
-        "--task",
-        "reach",
-        "--threshold",
-        "1.5",
-    ]);
+    let refused = |flag: &str, value: &str| {
+        err_line(&[
+            "factorize",
+            "masks",
+            "--encoder",
+            encoder_s,
+            "--task",
+            "reach",
+            flag,
+            value,
+        ])
+    };
+    let err = refused("--threshold", "1.5");
     assert!(err.contains("--threshold 1.5"), "{err}");
-    let err = err_line(&[
-        "factorize",
-        "masks",
-        "--encoder",
-        encoder_s,
-        "--task",
-        "reach",
-        "--k",
-        "0",
-    ]);
+    let err = refused("--k", "0");
     assert!(err.contains("--k [0]"), "{err}");
 }
 

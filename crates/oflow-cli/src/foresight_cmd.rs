@@ -301,22 +301,14 @@ pub(crate) fn collect_or_reuse(dir: &Path, sim: &SimSource) -> Result<PathBuf> {
         check_sim_provenance(dir, sim)?;
         eprintln!("reusing the simulator dataset {}", dir.display());
     } else {
-        let tasks = sim
-            .tasks
-            .iter()
-            .map(|t| t.parse())
-            .collect::<Result<Vec<oflow_sim::Task>, _>>()?;
-        let inject_tasks = sim
-            .injection
-            .tasks
-            .as_ref()
-            .map(|names| {
-                names
-                    .iter()
-                    .map(|t| t.parse())
-                    .collect::<Result<Vec<oflow_sim::Task>, _>>()
-            })
-            .transpose()?;
+        let parse = |names: &[String]| {
+            names
+                .iter()
+                .map(|t| t.parse())
+                .collect::<Result<Vec<oflow_sim::Task>, _>>()
+        };
+        let tasks = parse(&sim.tasks)?;
+        let inject_tasks = sim.injection.tasks.as_deref().map(parse).transpose()?;
         let c = crate::sim_cmd::collect_dataset(
             &tasks,
             sim.episodes,

@@ -383,6 +383,7 @@ impl Env {
     fn update_milestones(&mut self) {
         let target = self.scene.target_object;
         let lost = self.target_lost();
+        let to_goal = self.goal_distance();
         let m = &mut self.milestones;
         m.target_held |= target.is_some() && self.physics.held() == target;
         m.longest_still_hold = m.longest_still_hold.max(self.still_steps);
@@ -393,8 +394,7 @@ impl Env {
                 m.closest_grasp = Some(m.closest_grasp.map_or(d, |c| c.min(d)));
             }
         }
-        if let Some(d) = self.goal_distance() {
-            let m = &mut self.milestones;
+        if let Some(d) = to_goal {
             m.closest_to_goal = Some(m.closest_to_goal.map_or(d, |c| c.min(d)));
         }
     }

@@ -403,6 +403,67 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     assert!(e.contains("policy.safetensors"), "{e}");
     let e = failure(&["train-policy", "--config", &config("tiny-policy.toml")]);
     assert!(e.contains("no foresight checkpoint"), "{e}");
+
+    // The rollouts precomputed once (what the demo shares between oflow and no-oa) train the
+    // policy the fine-tune above trained, byte for byte; another variant's run refuses them.
+    let rollouts = dir.join("rollouts.safetensors");
+    let owned = |args: &[&str]| args.iter().map(|a| a.to_string()).collect::<Vec<String>>();
+    let policy_config = config("tiny-policy.toml");
+    let rollout_args = |variant: &str, threads: &str| {
+        owned(&[
+            "precompute-rollouts",
+            "--config",
+            &policy_config,
+            "--variant",
+            variant,
+            "--threads",
+            threads,
+            "--foresight",
+            s(&foresight),
+            "--out",
+            s(&rollouts),
+        ])
+    };
+    fn borrowed(args: &[String]) -> Vec<&str> {
+        args.iter().map(String::as_str).collect()
+    }
+    ok(&borrowed(&rollout_args("oflow", "2")));
+    let init = dir.join("plain/policy.safetensors");
+    let finetune = |run: &str, variant: &str| {
+        owned(&[
+            "train-policy",
+            "--config",
+            &policy_config,
+            "--variant",
+            variant,
+            "--foresight",
+            s(&foresight),
+            "--init",
+            s(&init),
+            "--rollouts",
+            s(&rollouts),
+            "--run-dir",
+            s(&dir.join(run)),
+        ])
+    };
+    ok(&borrowed(&finetune("oflow-shared", "oflow")));
+    assert!(
+        std::fs::read(dir.join("oflow-shared/policy.safetensors")).unwrap()
+            == std::fs::read(&policy).unwrap(),
+        "oflow trained on the precomputed rollouts differs from its own precomputation"
+    );
+    let e = failure(&borrowed(&finetune("no-foresight-shared", "no-foresight")));
+    assert!(
+        e.contains("variant 'no-foresight' reads no foresight rollout"),
+        "{e}"
+    );
+    let e = failure(&borrowed(&rollout_args("plain", "1")));
+    assert!(
+        e.contains("variant 'plain' reads no foresight rollout"),
+        "{e}"
+    );
+    let e = failure(&borrowed(&rollout_args("oflow", "0")));
+    assert!(e.contains("--threads 0"), "{e}");
 }
 
 #[test]

@@ -19,7 +19,9 @@
 //!
 //! Every phase leaves a marker in `DIR/.done/`, so rerunning the command after an interruption
 //! continues with the first unfinished phase. Two processes run at once where phases are
-//! independent (the machine has two cores and small trainings use one each).
+//! independent (the machine has two cores and small trainings use one each). The foresight
+//! is rolled out from every training frame once, on both cores, for the `oflow` and `no-oa`
+//! fine-tunes to share (`oflow precompute-rollouts`); the file goes when stage II is done.
 //!
 //! `cargo xtask smoke [--run-dir DIR]` is the same pipeline with the tiny configs, one
 //! variant on the fallback encoder and one on the tiny DINOv2 fixture.
@@ -58,6 +60,10 @@ const TIMING_STEPS: u64 = 100;
 const ROBUSTNESS_EPISODES: usize = 20;
 /// The phase `--robustness` adds (not counted against the 30-minute budget).
 const ROBUSTNESS_PHASE: &str = "evaluate under perturbations";
+/// The phase that rolls the foresight out once for `oflow` and `no-oa`.
+const ROLLOUTS_PHASE: &str = "stage II: foresight rollouts of every frame";
+/// The phase that fine-tunes every variant.
+const STAGE2_PHASE: &str = "stage II: fine-tune every variant";
 /// The sampler's initial-noise scale in every closed-loop evaluation: 0, the deterministic
 /// sampler (the flow from the noise distribution's mean). Chosen on the validation seeds:
 /// the shipped base solves 63.2 % there with it against 56.0 % with GR00T's unit noise
@@ -190,6 +196,11 @@ impl Progress {
 
     fn marker(&self, name: &str) -> PathBuf {
         self.done_dir.join(name.replace(' ', "_"))
+    }
+
+    /// Whether a phase finished in this or an earlier invocation.
+    pub(crate) fn is_done(&self, name: &str) -> bool {
+        self.marker(name).exists()
     }
 
     /// Run a finished phase again (it continues from what it left on disk).
@@ -386,6 +397,9 @@ pub fn run(args: &[String]) -> Result<()> {
     } else {
         None
     };
+    // `oflow` and `no-oa` roll the foresight out from the same frames with the same noise:
+    // one phase does it on both cores, and both fine-tunes read the file.
+    let rollouts = stage1.join("rollouts.safetensors");
     let finetune = |v: &str| {
         let out = dir.join("variants").join(v);
         let _ = std::fs::remove_dir_all(&out);
@@ -400,6 +414,9 @@ pub fn run(args: &[String]) -> Result<()> {
             .arg(&base_file)
             .arg("--run-dir")
             .arg(&out);
+        if matches!(v, "oflow" | "no-oa") {
+            cmd.arg("--rollouts").arg(&rollouts);
+        }
         (cmd, None, logs.join(format!("train-{v}.log")))
     };
     // `plain` reads no foresight, so it fine-tunes from the cache alone (and may start before
@@ -441,8 +458,25 @@ pub fn run(args: &[String]) -> Result<()> {
             &mut progress,
         )?;
     }
-    progress.step("stage II: fine-tune every variant", || {
-        // The two that precompute foresight prototypes for every frame (the long ones) first.
+    // The rollouts serve stage II alone and take 0.7 GB here: stage II deletes them when it
+    // has finished, and a stage II that must run again has them recomputed first.
+    if !progress.is_done(STAGE2_PHASE) && !rollouts.exists() {
+        progress.reopen(ROLLOUTS_PHASE)?;
+    }
+    progress.step(ROLLOUTS_PHASE, || {
+        run_cmd(
+            Command::new(&oflow)
+                .args(["precompute-rollouts", "--variant", "oflow", "--config"])
+                .arg(&policy_config)
+                .arg("--foresight")
+                .arg(&foresight)
+                .arg("--out")
+                .arg(&rollouts),
+        )
+    })?;
+    progress.step(STAGE2_PHASE, || {
+        // The two that precompute object tokens for every frame (oflow's prototypes take
+        // longest) first.
         let mut jobs: Vec<_> = ["oflow", "no-oa", "no-foresight"]
             .into_iter()
             .map(finetune)
@@ -470,7 +504,9 @@ pub fn run(args: &[String]) -> Result<()> {
         .arg("--run-dir")
         .arg(&out);
         jobs.push((cmd, None, logs.join("train-timing-no-precompute.log")));
-        run_parallel(jobs)
+        run_parallel(jobs)?;
+        std::fs::remove_file(&rollouts)
+            .with_context(|| format!("removing {} after stage II", rollouts.display()))
     })?;
     let eval_dir = dir.join(o.tagged("eval"));
     std::fs::create_dir_all(&eval_dir)?;
@@ -1129,9 +1165,12 @@ fn report(
         with["ms_per_step"].as_f64().unwrap_or(f64::NAN),
         without["ms_per_step"].as_f64().unwrap_or(f64::NAN),
     );
+    // The shared rollouts (a phase of their own since they serve two variants; absent in
+    // folders from before it), then oflow's own prototypes.
+    let rollouts_s = timings.get(ROLLOUTS_PHASE).copied().unwrap_or(0.0);
     let pre_s = with["precompute_s"].as_f64().unwrap_or(0.0);
     let steps = with["steps"].as_f64().unwrap_or(0.0);
-    let speedup = (steps * off_ms / 1e3) / (pre_s + steps * on_ms / 1e3);
+    let speedup = (steps * off_ms / 1e3) / (rollouts_s + pre_s + steps * on_ms / 1e3);
     let paired = paired_section(&evals, o)?;
     let results = json!({
         "variants": variants,
@@ -1151,7 +1190,7 @@ fn report(
         "eval_noise_scale": EVAL_NOISE_SCALE.parse::<f64>().unwrap_or(f64::NAN),
         "precompute": {
             "ms_per_step_with": on_ms, "ms_per_step_without": off_ms,
-            "precompute_s": pre_s, "speedup_over_finetune": speedup,
+            "rollouts_s": rollouts_s, "precompute_s": pre_s, "speedup_over_finetune": speedup,
         },
         "latency": latency,
         "timings_s": timings,
@@ -1412,9 +1451,11 @@ fn report(
     }
     md.push_str("\n## Prototype precomputation\n\n");
     md.push_str(&format!(
-        "With precomputed prototypes a fine-tuning step took {on_ms:.1} ms after {pre_s:.1} s of \
-         precomputation; without, {off_ms:.1} ms ({TIMING_STEPS} timing steps). Over \
-         {steps:.0} fine-tuning steps that is a {speedup:.1}x speed-up.\n"
+        "The foresight's rollouts of every training frame took {rollouts_s:.1} s (once, on every \
+         core, for `oflow` and `no-oa` both), `oflow`'s prototypes of them {pre_s:.1} s more; then \
+         a fine-tuning step took {on_ms:.1} ms. Without precomputation a step took {off_ms:.1} ms \
+         ({TIMING_STEPS} timing steps). Over {steps:.0} fine-tuning steps that is a \
+         {speedup:.1}x speed-up for `oflow` alone.\n"
     ));
     md.push_str("\n## Policy latency (mean per batched call, ms)\n\n| variant | batch | encode | foresight | factorize | vl | action | total |\n|---|---|---|---|---|---|---|---|\n");
     for v in VARIANTS {

@@ -54,7 +54,7 @@ fn run() -> Result<()> {
                  train-base [--run-dir DIR] [--continue-from FILE] [--install]  the plain base the demo fine-tunes from: 600 demonstrations per task, configs/base-policy.toml, then base-policy-continue.toml, base-policy-words.toml and base-policy-words-anneal.toml each from the last (--continue-from: skip the first phase and continue FILE; --install: write it to configs/policies/ and print its SHA-256)\n  \
                  train-encoder --config FILE [--dataset DIR] [--run-dir DIR] [--resume]  stage 0: a DINOv2-architecture encoder by masked-image modelling on the frames\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \
-                 train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--resume]  stage II"
+                 train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH] [--rollouts FILE] [--resume]  stage II (any other `oflow train-policy` option too)"
             );
             Ok(())
         }

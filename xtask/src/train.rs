@@ -2,7 +2,7 @@
 //! [--device D]`,
 //! `cargo xtask train-foresight --config FILE [--run-dir DIR] [--resume] [--device D]` and
 //! `cargo xtask train-policy --config FILE [--run-dir DIR] [--foresight PATH] [--init PATH]
-//! [--resume] [--device D]`: build `oflow` (release) and run stage I or II. What they run is
+//! [--rollouts FILE] [--resume] [--device D]` (and `oflow train-policy`'s other options): build `oflow` (release) and run stage I or II. What they run is
 //! `oflow train-encoder` / `oflow train-foresight` / `oflow train-policy` with the same arguments: data, latent
 //! cache, training, the checkpoint and the loss plot all happen there.
 
@@ -41,10 +41,13 @@ pub fn policy(args: &[String]) -> Result<()> {
             "--variant",
             "--steps",
             "--lr",
+            "--branch-lr",
             "--encoder",
             "--precompute",
             "--dataset",
             "--cache",
+            "--observation",
+            "--rollouts",
         ],
     )
 }

@@ -62,6 +62,9 @@ enum Command {
     /// Stage II: train the action expert with the foresight model and VL frozen; writes a
     /// self-contained policy.safetensors.
     TrainPolicy(policy_cmd::TrainPolicyArgs),
+    /// Stage II's foresight rollouts of every training frame, once, on every core: `oflow`
+    /// and `no-oa` fine-tunes of one config then read them (`train-policy --rollouts`).
+    PrecomputeRollouts(policy_cmd::PrecomputeRolloutsArgs),
     /// Closed-loop success of a policy in the simulator (95 % Wilson intervals).
     Eval(policy_cmd::EvalArgs),
     /// A policy's error on recorded (held-out) demonstrations: first action and whole chunk.
@@ -96,6 +99,7 @@ fn main() {
         Command::Foresight(cmd) => foresight_cmd::run(cmd),
         Command::Factorize(cmd) => factorize_cmd::run(cmd),
         Command::TrainPolicy(args) => policy_cmd::train(args),
+        Command::PrecomputeRollouts(args) => policy_cmd::precompute_rollouts(args),
         Command::Eval(args) => policy_cmd::eval(args),
         Command::OpenLoop(args) => open_loop_cmd::run(args),
         Command::Serve(args) => serve_cmd::run(args),

@@ -81,14 +81,13 @@ impl PolicyRunConfig {
     }
 }
 
+/// What stage II reads: the config, the frozen stages and the data (shared by
+/// `train-policy` and `precompute-rollouts`).
 #[derive(Args)]
-pub struct TrainPolicyArgs {
+pub struct PolicyInputArgs {
     /// Stage-II config (configs/smoke-policy.toml, configs/demo-policy.toml).
     #[arg(long)]
     config: PathBuf,
-    /// Run folder (default: `runs/<config name>`).
-    #[arg(long)]
-    run_dir: Option<PathBuf>,
     /// The frozen foresight checkpoint (overrides `[foresight] checkpoint`).
     #[arg(long)]
     foresight: Option<PathBuf>,
@@ -96,9 +95,6 @@ pub struct TrainPolicyArgs {
     /// an `[encoder]` table, e.g. configs/encoders/pixel-patch.toml).
     #[arg(long)]
     encoder: Option<PathBuf>,
-    /// Start the action expert from this policy file (the paper fine-tunes a pretrained head).
-    #[arg(long)]
-    init: Option<PathBuf>,
     /// Train on this LeRobot dataset (overrides `[data] dataset`).
     #[arg(long)]
     dataset: Option<PathBuf>,
@@ -113,6 +109,21 @@ pub struct TrainPolicyArgs {
     /// success bounds what the head and recipe can do and is never a camera result).
     #[arg(long)]
     observation: Option<String>,
+    /// Compute device.
+    #[arg(long, default_value = "flex")]
+    device: String,
+}
+
+#[derive(Args)]
+pub struct TrainPolicyArgs {
+    #[command(flatten)]
+    inputs: PolicyInputArgs,
+    /// Run folder (default: `runs/<config name>`).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Start the action expert from this policy file (the paper fine-tunes a pretrained head).
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Override `[train] steps`.
     #[arg(long)]
     steps: Option<u64>,
@@ -126,26 +137,44 @@ pub struct TrainPolicyArgs {
     /// Override `[train] precompute`.
     #[arg(long)]
     precompute: Option<bool>,
+    /// Read the foresight's predicted frames from this file (written by `oflow
+    /// precompute-rollouts` for the same config, foresight and data) instead of rolling out:
+    /// `oflow` and `no-oa` roll out the same frames with the same noise, so one file serves
+    /// both. The policy is the one the run would train without it.
+    #[arg(long)]
+    rollouts: Option<PathBuf>,
     /// Continue the run in --run-dir from its last checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Compute device.
-    #[arg(long, default_value = "flex")]
-    device: String,
+}
+
+#[derive(Args)]
+pub struct PrecomputeRolloutsArgs {
+    #[command(flatten)]
+    inputs: PolicyInputArgs,
+    /// The rollouts file to write (replaced only once the new one is complete).
+    #[arg(long)]
+    out: PathBuf,
+    /// Threads to roll out on (default: every core).
+    #[arg(long)]
+    threads: Option<usize>,
 }
 
 /// The dataset and cache of stage II: the config's, or those of the foresight run.
 fn data_paths(
     config: &PolicyRunConfig,
     foresight: Option<&Path>,
-    run_dir: &Path,
+    run_dir: Option<&Path>,
 ) -> Result<(PathBuf, PathBuf)> {
     if let Some(dataset) = &config.data.dataset {
-        let cache = config
-            .data
-            .cache
-            .clone()
-            .unwrap_or_else(|| run_dir.join("latents"));
+        let cache = match (&config.data.cache, run_dir) {
+            (Some(cache), _) => cache.clone(),
+            (None, Some(run_dir)) => run_dir.join("latents"),
+            (None, None) => bail!(
+                "{}: name its latent cache with --cache DIR (`oflow encode-dataset` builds one)",
+                dataset.display()
+            ),
+        };
         return Ok((dataset.clone(), cache));
     }
     let Some(foresight) = foresight else {
@@ -169,49 +198,66 @@ fn data_paths(
     Ok((path("dataset", "data"), path("cache", "latents")))
 }
 
-pub fn train(args: TrainPolicyArgs) -> Result<()> {
-    let mut config = PolicyRunConfig::load(&args.config)?;
-    if let Some(o) = &args.observation {
+/// The config with the command line's overrides, read before anything else is opened.
+fn load_config(inputs: &PolicyInputArgs) -> Result<PolicyRunConfig> {
+    let mut config = PolicyRunConfig::load(&inputs.config)?;
+    if let Some(o) = &inputs.observation {
         config.policy.observation = o.parse().with_context(|| format!("--observation {o}"))?;
     }
-    if let Some(v) = &args.variant {
+    if let Some(v) = &inputs.variant {
         config.policy.variant = v.parse()?;
     }
-    if let Some(steps) = args.steps {
-        config.train.steps = steps;
-    }
-    if let Some(lr) = args.lr {
-        config.train.lr = lr;
-    }
-    if let Some(lr) = args.branch_lr {
-        config.train.branch_lr = Some(lr);
-    }
-    if let Some(p) = args.precompute {
-        config.train.precompute = p;
-    }
-    if let Some(f) = &args.foresight {
+    if let Some(f) = &inputs.foresight {
         config.foresight.checkpoint = Some(f.clone());
     }
-    if let Some(d) = &args.dataset {
+    if let Some(d) = &inputs.dataset {
         config.data.dataset = Some(d.clone());
-        config.data.cache = args.cache.clone();
-    } else if args.cache.is_some() {
+        config.data.cache = inputs.cache.clone();
+    } else if inputs.cache.is_some() {
         bail!("--cache needs --dataset (the dataset the cache was made from)");
     }
-    let foresight_path = config.foresight.checkpoint.clone();
-    let plain_encoder = match (&foresight_path, config.policy.variant, &args.encoder) {
-        (Some(_), _, _) => None,
+    Ok(config)
+}
+
+/// Stage II's data (its latents built if missing, when there is a run folder to hold them)
+/// and frozen stages.
+struct Stage2Inputs {
+    dataset_dir: PathBuf,
+    data: PolicyData,
+    frozen: Frozen,
+    device: burn::tensor::Device,
+}
+
+/// The encoder a `plain` policy names with `--encoder` instead of a foresight checkpoint;
+/// refuses every other variant without one.
+fn plain_encoder(
+    config: &PolicyRunConfig,
+    inputs: &PolicyInputArgs,
+) -> Result<Option<oflow_encoder::EncoderSpec>> {
+    match (
+        &config.foresight.checkpoint,
+        config.policy.variant,
+        &inputs.encoder,
+    ) {
+        (Some(_), _, _) => Ok(None),
         (None, oflow_policy::Variant::Plain, Some(file)) => {
-            Some(oflow_encoder::EncoderSpec::from_file(file)?)
+            Ok(Some(oflow_encoder::EncoderSpec::from_file(file)?))
         }
         _ => bail!(
             "{}: no foresight checkpoint: pass --foresight RUN/foresight.safetensors or set [foresight] checkpoint (a plain policy may instead name --encoder FILE and --dataset DIR)",
-            args.config.display()
+            inputs.config.display()
         ),
-    };
-    let run_dir =
-        crate::foresight_cmd::prepare_run_dir(&args.config, args.run_dir.as_deref(), args.resume)?;
-    let device = oflow_core::device::parse_device(&args.device)?;
+    }
+}
+
+fn open_inputs(
+    config: &PolicyRunConfig,
+    inputs: &PolicyInputArgs,
+    plain_encoder: Option<oflow_encoder::EncoderSpec>,
+    run_dir: Option<&Path>,
+) -> Result<Stage2Inputs> {
+    let device = oflow_core::device::parse_device(&inputs.device)?;
+    let foresight_path = config.foresight.checkpoint.clone();
     if let Some(path) = &foresight_path {
         // Refuse a wrong file before its folder is searched for data.
         let metadata = oflow_foresight::checkpoint::read_metadata(path)?;
@@ -225,10 +271,15 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
             );
         }
     }
-    let (dataset_dir, cache_dir) = data_paths(&config, foresight_path.as_deref(), &run_dir)?;
+    let (dataset_dir, cache_dir) = data_paths(config, foresight_path.as_deref(), run_dir)?;
     let dataset = LeRobotDataset::open(&dataset_dir)?;
     let cache = if cache_dir.exists() {
         LatentCache::open(&cache_dir)?
+    } else if run_dir.is_none() {
+        bail!(
+            "the latent cache {} does not exist: build it with `oflow encode-dataset` (or train once, which builds it)",
+            cache_dir.display()
+        );
     } else {
         // A dataset of its own: encode it with the foresight run's encoder.
         let spec = match (&plain_encoder, &foresight_path) {
@@ -244,7 +295,7 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
                 oflow_core::config::from_json_value(stage1["encoder"].clone())
                     .map_err(|e| anyhow::anyhow!("{}: oflow.config.encoder: {e}", path.display()))?
             }
-            (None, None) => unreachable!("checked above"),
+            (None, None) => unreachable!("checked by plain_encoder"),
         };
         let encoder = ImageEncoder::from_spec(&spec, &device)?;
         let options = EncodeOptions {
@@ -258,10 +309,6 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         })?;
         bar.finish_and_clear();
         LatentCache::open(&cache_dir)?
-    };
-    let stage = PolicyTrainConfig {
-        policy: config.policy.clone(),
-        train: config.train.clone(),
     };
     let data = PolicyData::new(
         &dataset,
@@ -277,7 +324,45 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
             &device,
         )?,
         (None, Some(spec)) => Frozen::encoder_only(spec, data.cache(), &device)?,
-        (None, None) => unreachable!("checked above"),
+        (None, None) => unreachable!("checked by plain_encoder"),
+    };
+    Ok(Stage2Inputs {
+        dataset_dir,
+        data,
+        frozen,
+        device,
+    })
+}
+
+pub fn train(args: TrainPolicyArgs) -> Result<()> {
+    let mut config = load_config(&args.inputs)?;
+    if let Some(steps) = args.steps {
+        config.train.steps = steps;
+    }
+    if let Some(lr) = args.lr {
+        config.train.lr = lr;
+    }
+    if let Some(lr) = args.branch_lr {
+        config.train.branch_lr = Some(lr);
+    }
+    if let Some(p) = args.precompute {
+        config.train.precompute = p;
+    }
+    let encoder = plain_encoder(&config, &args.inputs)?;
+    let run_dir = crate::foresight_cmd::prepare_run_dir(
+        &args.inputs.config,
+        args.run_dir.as_deref(),
+        args.resume,
+    )?;
+    let Stage2Inputs {
+        dataset_dir,
+        data,
+        frozen,
+        device,
+    } = open_inputs(&config, &args.inputs, encoder, Some(&run_dir))?;
+    let stage = PolicyTrainConfig {
+        policy: config.policy.clone(),
+        train: config.train.clone(),
     };
     eprintln!(
         "stage II: variant {}, {} training frames from {}, foresight {}",
@@ -309,6 +394,7 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
             resume: args.resume,
             init: args.init.clone(),
             stop_after: None,
+            rollouts: args.rollouts.clone(),
         },
         |r| {
             bar.set_position(r.step);
@@ -358,6 +444,55 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         ),
         "velocity MSE",
     )?;
+    Ok(())
+}
+
+/// `oflow precompute-rollouts`: the foresight's predicted frames for every training frame,
+/// once, for `train-policy --rollouts` (the `oflow` and `no-oa` fine-tunes of one config read
+/// the same file).
+pub fn precompute_rollouts(args: PrecomputeRolloutsArgs) -> Result<()> {
+    let config = load_config(&args.inputs)?;
+    let encoder = plain_encoder(&config, &args.inputs)?;
+    let threads = match args.threads {
+        Some(0) => bail!("--threads 0: expected at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    let Stage2Inputs {
+        dataset_dir,
+        data,
+        frozen,
+        device,
+    } = open_inputs(&config, &args.inputs, encoder, None)?;
+    let stage = PolicyTrainConfig {
+        policy: config.policy.clone(),
+        train: config.train.clone(),
+    };
+    eprintln!(
+        "rolling the foresight out from {} frames of {} on {threads} threads",
+        data.len(),
+        dataset_dir.display()
+    );
+    let started = std::time::Instant::now();
+    let bar = crate::progress(data.len() as u64, "rollouts");
+    let summary = oflow_trainer::rollouts::write_rollouts(
+        &stage,
+        &data,
+        &frozen,
+        &args.out,
+        &device,
+        threads,
+        |done| bar.set_position(done as u64),
+    )?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {} ({} frames x {} predicted, {} threads, {:.1} s)",
+        summary.path.display(),
+        summary.frames,
+        summary.predicted,
+        summary.threads,
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 

@@ -142,26 +142,41 @@ impl Conditioner {
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }
-            Variant::Oflow => {
+            Variant::Oflow | Variant::NoOa => {
                 let start = Instant::now();
-                let frames = objects.rollout_history(frames, rng)?;
-                timings.foresight_ms = elapsed_ms4(start, &frames);
+                let predicted = objects.rollout_history(frames, rng)?;
+                timings.foresight_ms = elapsed_ms4(start, &predicted);
                 let start = Instant::now();
-                let t = objects.prototypes(frames)?;
-                timings.factorize_ms = elapsed_ms(start, &t.tokens);
-                t
-            }
-            Variant::NoOa => {
-                let start = Instant::now();
-                let frames = objects.rollout_history(frames, rng)?;
-                timings.foresight_ms = elapsed_ms4(start, &frames);
-                let start = Instant::now();
-                let t = pooled_patches(frames, self.grid, self.patch_pool, objects.place_dim())?;
+                let t = self.objects_from_rollout(predicted)?;
                 timings.factorize_ms = elapsed_ms(start, &t.tokens);
                 t
             }
         };
         Ok((Some(tokens), timings))
+    }
+
+    /// The object tokens of the variants that roll the foresight out (`oflow`: prototypes,
+    /// `no-oa`: pooled patches), from frames it already predicted. The two read the same
+    /// rollout, so a trainer may compute it once and give it to both; [`Conditioner::objects`]
+    /// is this after [`ForesightObjects::rollout_history`].
+    ///
+    /// # Shapes
+    /// `predicted`: raw `[B, M, L, C]` → tokens `[B, N, C]` (as [`Conditioner::objects`]).
+    pub fn objects_from_rollout(&self, predicted: Tensor<4>) -> Result<ObjectTokens, PolicyError> {
+        let objects = match (&self.objects, self.variant.uses_foresight()) {
+            (Some(objects), true) => objects,
+            _ => {
+                return Err(PolicyError::Config(format!(
+                    "variant '{}' reads no foresight rollout (only oflow and no-oa do)",
+                    self.variant.name()
+                )));
+            }
+        };
+        if self.variant == Variant::Oflow {
+            objects.prototypes(predicted)
+        } else {
+            pooled_patches(predicted, self.grid, self.patch_pool, objects.place_dim())
+        }
     }
 }
 

@@ -24,6 +24,7 @@
 //! ```
 
 pub mod ema;
+pub mod rollouts;
 pub mod schedule;
 pub mod stage0;
 pub mod stage1;

@@ -51,6 +51,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
+use crate::rollouts::{RolloutsFile, roll_out};
 use crate::schedule::{Decay, LrSchedule};
 use crate::stage1::{
     after_step, append_metrics, average_and_clip, commit_checkpoint, io, read_checkpoint,
@@ -66,7 +67,7 @@ pub use crate::stage1::{METRICS_FILE, OPTIMIZER_FILE, STATE_FILE};
 const IN_MEMORY_BYTES: usize = 2 << 30;
 
 /// Frames per batch of the frozen stages when precomputing.
-const PRECOMPUTE_BATCH: usize = 64;
+pub(crate) const PRECOMPUTE_BATCH: usize = 64;
 
 /// What the policy is made of (`[policy]`); the trainer fills in what the data and the
 /// foresight checkpoint fix (object branch, widths, grid, encoder, dimensions).
@@ -274,7 +275,7 @@ impl Frozen {
         })
     }
 
-    fn foresight_sha256(&self) -> Option<&str> {
+    pub(crate) fn foresight_sha256(&self) -> Option<&str> {
         self.foresight.as_ref().map(|f| f.sha256.as_str())
     }
 }
@@ -514,7 +515,7 @@ impl PolicyData {
     ///
     /// # Shapes
     /// → `[B, frames, L, C]`.
-    fn history(
+    pub(crate) fn history(
         &self,
         picks: &[usize],
         frames: usize,
@@ -646,6 +647,10 @@ pub struct PolicyRunOptions {
     pub init: Option<PathBuf>,
     /// Stop after this many completed steps (simulates an interruption; tests use it).
     pub stop_after: Option<u64>,
+    /// With `precompute`, read the foresight's predicted frames from this file
+    /// ([`crate::rollouts::write_rollouts`]) instead of rolling out (`oflow` and `no-oa`
+    /// only; a file made for another foresight, dataset, history or seed is refused).
+    pub rollouts: Option<PathBuf>,
 }
 
 /// One optimizer step, as logged to `metrics.jsonl`.
@@ -938,8 +943,24 @@ pub fn train_policy(
     };
 
     let started = Instant::now();
+    let rollouts = match &options.rollouts {
+        Some(_) if !t.precompute => {
+            return Err(TrainError::Config(
+                "--rollouts needs train.precompute = true (it replaces the precomputed rollouts)"
+                    .into(),
+            ));
+        }
+        Some(path) => Some(RolloutsFile::open(path, &spec, t.seed, data, frozen)?),
+        None => None,
+    };
     let precomputed = if t.precompute && spec.variant != Variant::Plain {
-        Some(precompute(&conditioner, data, t.seed, &frozen_device)?)
+        Some(precompute(
+            &conditioner,
+            data,
+            t.seed,
+            rollouts,
+            &frozen_device,
+        )?)
     } else {
         None
     };
@@ -1194,19 +1215,32 @@ fn precompute(
     conditioner: &Conditioner,
     data: &PolicyData,
     seed: u64,
+    mut rollouts: Option<RolloutsFile>,
     device: &Device,
 ) -> Result<Precomputed, TrainError> {
     let n = data.samples.len();
     let mut tokens = Vec::new();
     let mut layout = None;
     let all: Vec<usize> = (0..n).collect();
-    let frames = conditioner.history_frames();
-    let stride = conditioner.history_stride();
-    for (chunk, picks) in all.chunks(PRECOMPUTE_BATCH).enumerate() {
-        let history = data.history(picks, frames, stride, device)?;
-        let (objects, _) =
-            conditioner.objects(history, &mut rng_for(seed, chunk as u64, Stream::Sampling))?;
-        let objects = objects.expect("a variant with object tokens");
+    for (k, picks) in all.chunks(PRECOMPUTE_BATCH).enumerate() {
+        let objects = if conditioner.variant().uses_foresight() {
+            // The rollouts of batch k, read or rolled out (the same noise either way).
+            let predicted = match &mut rollouts {
+                Some(file) => file.read(picks[0], picks.len(), device)?,
+                None => roll_out(conditioner, data, picks, seed, k, device)?,
+            };
+            conditioner.objects_from_rollout(predicted)?
+        } else {
+            let history = data.history(
+                picks,
+                conditioner.history_frames(),
+                conditioner.history_stride(),
+                device,
+            )?;
+            let (objects, _) =
+                conditioner.objects(history, &mut rng_for(seed, k as u64, Stream::Sampling))?;
+            objects.expect("a variant with object tokens")
+        };
         let [_, per, c] = objects.tokens.dims();
         layout.get_or_insert((per * c, objects.frames.clone(), objects.levels.clone(), per));
         tokens.extend(to_vec(objects.tokens));

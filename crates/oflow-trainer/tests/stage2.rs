@@ -15,10 +15,11 @@ use oflow_foresight::{ForesightConfig, RolloutConfig};
 use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
 use oflow_policy::checkpoint;
 use oflow_policy::{LoadOptions, Policy, PolicyError, PolicyInput, Variant};
+use oflow_trainer::rollouts::write_rollouts;
 use oflow_trainer::stage1::{ForesightTrainConfig, RunOptions, TrainSettings};
 use oflow_trainer::stage2::{
-    POLICY_FILE, PolicyData, PolicyRunOptions, PolicyStepReport, PolicyTemplate, PolicyTrainConfig,
-    PolicyTrainSettings, load_foresight, train_policy,
+    Frozen, POLICY_FILE, PolicyData, PolicyRunOptions, PolicyStepReport, PolicyTemplate,
+    PolicyTrainConfig, PolicyTrainSettings, load_foresight, train_policy,
 };
 use oflow_trainer::train_foresight;
 use oflow_vl::StandInConfig;
@@ -82,11 +83,20 @@ fn dataset_spec(state: &[&str], action: &[&str], environment_state: &[&str]) -> 
 /// A dataset of a square moving right (2 state values, 2 action values), its latent cache,
 /// and a foresight checkpoint trained for a few steps on it.
 fn setup(dir: &Path, foresight_seed: u64) -> (LeRobotDataset, LatentCache, std::path::PathBuf) {
+    setup_episodes(dir, foresight_seed, 3)
+}
+
+/// [`setup`] with `episodes` episodes of 12 frames (the first call in `dir` decides).
+fn setup_episodes(
+    dir: &Path,
+    foresight_seed: u64,
+    episodes: usize,
+) -> (LeRobotDataset, LatentCache, std::path::PathBuf) {
     let spec = dataset_spec(&["x", "v"], &["dx", "grip"], &["x", "v", "square_x"]);
     let data = dir.join("data");
     if !data.exists() {
         let mut writer = DatasetWriter::create(&data, spec, false).unwrap();
-        for e in 0..3 {
+        for e in 0..episodes {
             let frames: Vec<FrameRecord> = (0..12)
                 .map(|f| FrameRecord {
                     images: vec![frame(f, e)],
@@ -271,20 +281,8 @@ fn train(
     run: &str,
     options: PolicyRunOptions,
 ) -> Result<Vec<PolicyStepReport>, oflow_trainer::TrainError> {
-    let (dataset, cache, foresight) = setup(dir, foresight_seed);
+    let (data, frozen) = open_data(dir, foresight_seed, 3, config)?;
     let device = Device::flex();
-    let data = PolicyData::new(
-        &dataset,
-        cache,
-        config.policy.head.action_horizon,
-        config.policy.observation,
-    )?;
-    let frozen = load_foresight(
-        &foresight,
-        config.policy.factorizer.clone(),
-        data.cache(),
-        &device,
-    )?;
     let mut reports = Vec::new();
     train_policy(
         config,
@@ -297,6 +295,29 @@ fn train(
         |r| reports.push(r.clone()),
     )?;
     Ok(reports)
+}
+
+/// The stage-II data and frozen stages of [`setup_episodes`] for `config`.
+fn open_data(
+    dir: &Path,
+    foresight_seed: u64,
+    episodes: usize,
+    config: &PolicyTrainConfig,
+) -> Result<(PolicyData, Frozen), oflow_trainer::TrainError> {
+    let (dataset, cache, foresight) = setup_episodes(dir, foresight_seed, episodes);
+    let data = PolicyData::new(
+        &dataset,
+        cache,
+        config.policy.head.action_horizon,
+        config.policy.observation,
+    )?;
+    let frozen = load_foresight(
+        &foresight,
+        config.policy.factorizer.clone(),
+        data.cache(),
+        &Device::flex(),
+    )?;
+    Ok((data, frozen))
 }
 
 fn losses(dir: &Path, run: &str) -> Vec<(u64, f64)> {
@@ -385,6 +406,122 @@ fn resumed_run_reproduces_the_uninterrupted_one() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("[train] section differs"), "{err}");
+}
+
+/// `oflow` and `no-oa` read one file of rollouts, written on two threads, and train exactly
+/// the policies they train when they roll out themselves; a file made for another run is
+/// refused by the field that differs, and a refused write leaves the earlier file as it was.
+#[test]
+fn shared_rollouts_train_the_policies_the_trainer_computes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    // 12 episodes of 12 frames: 144 frames, three batches of rollout noise (64, 64, 16).
+    let episodes = 12;
+    let device = Device::flex();
+    let policy = |run: &str| std::fs::read(dir.join(run).join(POLICY_FILE)).unwrap();
+    let run = |c: &PolicyTrainConfig, name: &str, rollouts: Option<&Path>| {
+        let (data, frozen) = open_data(dir, 0, episodes, c)?;
+        train_policy(
+            c,
+            serde_json::json!({}),
+            &data,
+            &frozen,
+            &dir.join(name),
+            &device,
+            &PolicyRunOptions {
+                rollouts: rollouts.map(Path::to_path_buf),
+                ..Default::default()
+            },
+            |_| {},
+        )
+    };
+    let write = |c: &PolicyTrainConfig, out: &Path, threads: usize| {
+        let (data, frozen) = open_data(dir, 0, episodes, c)?;
+        write_rollouts(c, &data, &frozen, out, &device, threads, |_| {})
+    };
+    let shared = dir.join("rollouts.safetensors");
+    let summary = write(&config(Variant::Oflow, 3), &shared, 2).unwrap();
+    assert_eq!(
+        (summary.frames, summary.predicted, summary.threads),
+        (144, 2, 2)
+    );
+    let one_thread = dir.join("one-thread.safetensors");
+    write(&config(Variant::NoOa, 3), &one_thread, 1).unwrap();
+    assert_eq!(
+        std::fs::read(&shared).unwrap(),
+        std::fs::read(&one_thread).unwrap(),
+        "the threads' split or the variant changed the rollouts"
+    );
+    for variant in [Variant::Oflow, Variant::NoOa] {
+        let c = config(variant, 3);
+        let name = variant.name();
+        run(&c, &format!("own-{name}"), None).unwrap();
+        run(&c, &format!("shared-{name}"), Some(&shared)).unwrap();
+        assert!(
+            policy(&format!("own-{name}")) == policy(&format!("shared-{name}")),
+            "{name}: the policy trained on the shared rollouts differs"
+        );
+    }
+
+    let refused =
+        |c: &PolicyTrainConfig, file: &Path| run(c, "refused", Some(file)).unwrap_err().to_string();
+    let mut other_seed = config(Variant::Oflow, 3);
+    other_seed.train.seed = 6;
+    let err = refused(&other_seed, &shared);
+    assert!(err.contains("oflow.seed is 5, this run needs 6"), "{err}");
+    let mut history = config(Variant::NoOa, 3);
+    history.policy.foresight_history = 2;
+    let err = refused(&history, &shared);
+    assert!(
+        err.contains("oflow.history_frames is 1, this run needs 2"),
+        "{err}"
+    );
+    let err = refused(&config(Variant::NoForesight, 3), &shared);
+    assert!(
+        err.contains("variant 'no-foresight' reads no foresight rollout"),
+        "{err}"
+    );
+    let mut live = config(Variant::Oflow, 3);
+    live.train.precompute = false;
+    let err = refused(&live, &shared);
+    assert!(err.contains("train.precompute = true"), "{err}");
+    // Another dataset (3 episodes) under the same foresight seed.
+    let small = tempfile::tempdir().unwrap();
+    let (data, frozen) = open_data(small.path(), 0, 3, &config(Variant::Oflow, 3)).unwrap();
+    let err = train_policy(
+        &config(Variant::Oflow, 3),
+        serde_json::json!({}),
+        &data,
+        &frozen,
+        &small.path().join("refused"),
+        &device,
+        &PolicyRunOptions {
+            rollouts: Some(shared.clone()),
+            ..Default::default()
+        },
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("oflow.foresight_sha256 is"), "{err}");
+    // Not a rollouts file at all.
+    let err = refused(
+        &config(Variant::Oflow, 3),
+        &dir.join("own-oflow").join(POLICY_FILE),
+    );
+    assert!(err.contains(POLICY_FILE), "{err}");
+
+    // A refused write (plain rolls nothing out) keeps the earlier file and leaves no partial.
+    let before = std::fs::read(&shared).unwrap();
+    let err = write(&config(Variant::Plain, 3), &shared, 2)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("variant 'plain' reads no foresight rollout"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&shared).unwrap(), before);
+    assert!(!dir.join("rollouts.safetensors.partial").exists());
 }
 
 #[test]

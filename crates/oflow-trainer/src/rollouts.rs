@@ -2,10 +2,11 @@
 //! by every variant that rolls the foresight out.
 //!
 //! `oflow` and `no-oa` precompute their object tokens from the same rollouts: the same frames,
-//! the same history, the same noise per batch of [`PRECOMPUTE_BATCH`] frames. Only what they
-//! make of the predicted frames differs (hierarchical prototypes, pooled patches). The
-//! rollout is most of that work, so [`write_rollouts`] does it once (on several threads) into
-//! a one-tensor safetensors file, and [`train_policy`](crate::stage2::train_policy) with
+//! the same history, the same noise per batch of 64 frames (the trainer's precompute batch).
+//! Only what they make of the predicted frames differs (hierarchical prototypes, pooled
+//! patches). The rollout is most of that work, so [`write_rollouts`] does it once (on
+//! several threads) into a one-tensor safetensors file, and
+//! [`train_policy`](crate::stage2::train_policy) with
 //! [`PolicyRunOptions::rollouts`](crate::stage2::PolicyRunOptions::rollouts) reads it instead
 //! of rolling out. The object tokens, and so the trained policy, are bit-identical to the
 //! trainer's own precomputation.

@@ -27,11 +27,13 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use oflow_latents::{LatentDtype, ShardReader, ShardWriter};
-use oflow_nn::noise::{Stream, rng_for};
+
 use oflow_policy::{Conditioner, PolicySpec};
 
 use crate::TrainError;
-use crate::stage2::{Frozen, PRECOMPUTE_BATCH, PolicyData, PolicyTrainConfig, resolve_spec};
+use crate::stage2::{
+    Frozen, PRECOMPUTE_BATCH, PolicyData, PolicyTrainConfig, precompute_batch, resolve_spec,
+};
 
 /// The tensor of a rollouts file.
 pub const ROLLOUTS_TENSOR: &str = "predicted";
@@ -298,16 +300,11 @@ pub(crate) fn roll_out(
     k: usize,
     device: &Device,
 ) -> Result<Tensor<4>, TrainError> {
-    let history = data.history(
-        picks,
-        conditioner.history_frames(),
-        conditioner.history_stride(),
-        device,
-    )?;
+    let (history, mut noise) = precompute_batch(conditioner, data, picks, seed, k, device)?;
     let foresight = conditioner
         .foresight()
         .expect("a variant that rolls the foresight out");
-    Ok(foresight.rollout_history(history, &mut rng_for(seed, k as u64, Stream::Sampling))?)
+    Ok(foresight.rollout_history(history, &mut noise)?)
 }
 
 fn rollout_conditioner(

@@ -48,6 +48,7 @@ use oflow_policy::{
 };
 use oflow_vl::StandInConfig;
 use rand::Rng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -1211,6 +1212,29 @@ fn move_to(t: Tensor<3>, device: &Device) -> Tensor<3> {
     Tensor::from_data(t.into_data(), device)
 }
 
+/// Batch `k` of the precomputation (frames `picks`): the conditioner's history window and
+/// the batch's noise. The noise depends on `seed` and `k` alone, so the trainer's own
+/// precomputation and the shared rollouts (`crate::rollouts`) draw the same.
+///
+/// # Shapes
+/// → history `[B, frames, L, C]`.
+pub(crate) fn precompute_batch(
+    conditioner: &Conditioner,
+    data: &PolicyData,
+    picks: &[usize],
+    seed: u64,
+    k: usize,
+    device: &Device,
+) -> Result<(Tensor<4>, ChaCha8Rng), TrainError> {
+    let history = data.history(
+        picks,
+        conditioner.history_frames(),
+        conditioner.history_stride(),
+        device,
+    )?;
+    Ok((history, rng_for(seed, k as u64, Stream::Sampling)))
+}
+
 fn precompute(
     conditioner: &Conditioner,
     data: &PolicyData,
@@ -1231,14 +1255,8 @@ fn precompute(
             };
             conditioner.objects_from_rollout(predicted)?
         } else {
-            let history = data.history(
-                picks,
-                conditioner.history_frames(),
-                conditioner.history_stride(),
-                device,
-            )?;
-            let (objects, _) =
-                conditioner.objects(history, &mut rng_for(seed, k as u64, Stream::Sampling))?;
+            let (history, mut noise) = precompute_batch(conditioner, data, picks, seed, k, device)?;
+            let (objects, _) = conditioner.objects(history, &mut noise)?;
             objects.expect("a variant with object tokens")
         };
         let [_, per, c] = objects.tokens.dims();

@@ -21,6 +21,7 @@ use crate::layers::{
     AdaLayerNorm, Attention, CategorySpecificMlp, FeedForward, MultiEmbodimentActionEncoder,
     VlBlock, bucket_sinusoid,
 };
+use oflow_nn::linear::LinearRows;
 
 /// Sizes of the head. Defaults are GR00T-N1.5-3B's; a config file names only what differs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -411,6 +412,19 @@ impl ActionHead {
                 embodiment.dims()[0]
             )));
         }
+        let ids = embodiment.clone().into_data().convert::<i64>();
+        let ids = ids.as_slice::<i64>().map_err(|e| {
+            ActionExpertError::Shape(format!("embodiment ids are not readable as i64: {e:?}"))
+        })?;
+        if let Some(&bad) = ids
+            .iter()
+            .find(|&&id| id < 0 || id as usize >= self.config.max_num_embodiments)
+        {
+            return Err(ActionExpertError::Shape(format!(
+                "embodiment id {bad}: expected 0..{} (max_num_embodiments)",
+                self.config.max_num_embodiments
+            )));
+        }
         let vl = self.process_vl(vl, vl_mask.as_ref());
         let state = self.state_encoder.forward(state, &embodiment);
         Ok(Conditioning {
@@ -472,33 +486,29 @@ impl ActionHead {
             let n = block.norm1.forward(x.clone(), temb.clone());
             let attn = &block.attn1;
             let a = if i % 2 == 0 {
-                let q = attn.split(attn.to_q.forward(n));
-                let k = attn.split(attn.to_k.forward(cond.vl.clone()));
-                let v = attn.split(attn.to_v.forward(cond.vl.clone()));
+                let q = attn.split(attn.to_q.rows(n));
+                let k = attn.split(attn.to_k.rows(cond.vl.clone()));
+                let v = attn.split(attn.to_v.rows(cond.vl.clone()));
                 let mut mixed = Attention::attend(q.clone(), k, v, cond.vl_mask.as_ref());
                 if let (Some(branch), Some(s)) = (&block.objects, &objects) {
                     let s = branch.obj_norm.forward(s.clone());
-                    let k = attn.split(branch.to_k_obj.forward(s.clone()));
-                    let v = attn.split(branch.to_v_obj.forward(s));
+                    let k = attn.split(branch.to_k_obj.rows(s.clone()));
+                    let v = attn.split(branch.to_v_obj.rows(s));
                     mixed = mixed + Attention::attend(q, k, v, None);
                 }
-                attn.to_out.forward(mixed)
+                attn.to_out.rows(mixed)
             } else {
                 attn.forward(n.clone(), n, None)
             };
             x = x + a;
             x = x.clone() + block.ff.forward(layer_norm(x, 1e-5));
         }
-        let e = self
-            .model
-            .proj_out_1
-            .forward(silu(temb))
-            .unsqueeze_dim::<3>(1);
+        let e = self.model.proj_out_1.rows(silu(temb)).unsqueeze_dim::<3>(1);
         let [shift, scale] = e.chunk(2, 2).try_into().expect("two chunks");
         let out = self
             .model
             .proj_out_2
-            .forward(layer_norm(x, 1e-6) * (scale + 1.0) + shift);
+            .rows(layer_norm(x, 1e-6) * (scale + 1.0) + shift);
         let pred = self.action_decoder.forward(out, &cond.embodiment);
         let n = pred.dims()[1];
         Ok(pred.slice([0..b, n - h..n, 0..a]))
@@ -508,7 +518,7 @@ impl ActionHead {
     fn timestep_embedding(&self, buckets: &[i64], device: &Device) -> Tensor<2> {
         let emb = &self.model.timestep_encoder.timestep_embedder;
         let features = bucket_sinusoid(buckets, 256, false, device);
-        emb.linear_2.forward(silu(emb.linear_1.forward(features)))
+        emb.linear_2.rows(silu(emb.linear_1.rows(features)))
     }
 
     /// Object tokens with their frame and level embeddings added, or `None` without a branch.
@@ -605,5 +615,53 @@ impl ActionHead {
             a = a + v * (1.0 / steps as f64);
         }
         Ok(a)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Distribution, Int};
+
+    #[test]
+    fn an_embodiment_id_outside_the_table_is_refused_by_name() {
+        let device = Device::flex();
+        let config = ActionHeadConfig {
+            action_dim: 4,
+            action_horizon: 4,
+            max_state_dim: 6,
+            hidden_size: 16,
+            input_embedding_dim: 16,
+            backbone_embedding_dim: 12,
+            max_num_embodiments: 2,
+            num_target_vision_tokens: 2,
+            max_seq_len: 16,
+            dit_layers: 1,
+            dit_heads: 2,
+            dit_head_dim: 8,
+            vl_layers: 1,
+            vl_heads: 2,
+            vl_head_dim: 6,
+            ..ActionHeadConfig::gr00t_n15()
+        };
+        let head = config.init(0, &device).unwrap();
+        let vl = || Tensor::<3>::random([2, 5, 12], Distribution::Normal(0.0, 1.0), &device);
+        let state = || Tensor::<3>::zeros([2, 1, 6], &device);
+        let ids = |v: [i64; 2]| Tensor::<1, Int>::from_ints(v, &device);
+        assert!(
+            head.condition(vl(), None, state(), ids([0, 1]), None)
+                .is_ok()
+        );
+        for bad in [[0, 2], [-1, 0]] {
+            let e = head
+                .condition(vl(), None, state(), ids(bad), None)
+                .err()
+                .expect("an id outside 0..2 is refused")
+                .to_string();
+            assert!(
+                e.contains("embodiment id") && e.contains("0..2 (max_num_embodiments)"),
+                "{e}"
+            );
+        }
     }
 }

@@ -7,9 +7,13 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, Linear};
-use burn::tensor::activation::{gelu_approximate, relu, sigmoid, silu, softmax};
+use burn::tensor::activation::{relu, sigmoid, silu, softmax};
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use oflow_nn::activation::gelu_tanh;
 use oflow_nn::init::SeededInit;
+use oflow_nn::linear::LinearRows;
 use oflow_nn::norm::layer_norm;
 
 /// `y[b] = x[b] · W[id[b]] + b[id[b]]`, one weight matrix per embodiment.
@@ -37,9 +41,20 @@ impl CategorySpecificLinear {
         }
     }
 
+    /// Every id must be below `E` (the head checks them once per chunk).
+    ///
     /// # Shapes
     /// `x`: `[B, T, in]`, `ids`: `[B]` → `[B, T, out]`.
     pub fn forward(&self, x: Tensor<3>, ids: &Tensor<1, Int>) -> Tensor<3> {
+        let [e, d_in, d_out] = self.weight.dims();
+        if e == 1 {
+            // One embodiment: every id is 0, so one [B·T, in] × [in, out] product replaces
+            // gathering a copy of the weight per sample (and scattering its gradient back).
+            let [b, t, _] = x.dims();
+            let w = self.weight.val().reshape([d_in, d_out]);
+            let y = x.reshape([b * t, d_in]).matmul(w) + self.bias.val();
+            return y.reshape([b, t, d_out]);
+        }
         let w = self.weight.val().select(0, ids.clone());
         let b = self.bias.val().select(0, ids.clone()).unsqueeze_dim::<3>(1);
         x.matmul(w) + b
@@ -210,6 +225,17 @@ impl Attention {
         mask: Option<&Tensor<2, Bool>>,
     ) -> Tensor<3> {
         let [b, h, n, d] = q.dims();
+        if !q.is_autodiff() {
+            // Inference: the backend's fused attention (no score tensors materialized).
+            // Training keeps the composition below, whose backward burn knows.
+            let blocked = mask.map(|mask| {
+                let nk = mask.dims()[1];
+                mask.clone().bool_not().reshape([b, 1, 1, nk])
+            });
+            return attention(q, k, v, blocked, None, AttentionModuleOptions::default())
+                .swap_dims(1, 2)
+                .reshape([b, n, h * d]);
+        }
         let mut scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (d as f64).sqrt());
         if let Some(mask) = mask {
             let nk = mask.dims()[1];
@@ -234,10 +260,10 @@ impl Attention {
         context: Tensor<3>,
         mask: Option<&Tensor<2, Bool>>,
     ) -> Tensor<3> {
-        let q = self.split(self.to_q.forward(x));
-        let k = self.split(self.to_k.forward(context.clone()));
-        let v = self.split(self.to_v.forward(context));
-        self.to_out.forward(Self::attend(q, k, v, mask))
+        let q = self.split(self.to_q.rows(x));
+        let k = self.split(self.to_k.rows(context.clone()));
+        let v = self.split(self.to_v.rows(context));
+        self.to_out.rows(Self::attend(q, k, v, mask))
     }
 }
 
@@ -262,8 +288,7 @@ impl FeedForward {
     /// # Shapes
     /// `[B, N, d]` → `[B, N, d]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.proj_out
-            .forward(gelu_approximate(self.proj_in.forward(x)))
+        self.proj_out.rows(gelu_tanh(self.proj_in.rows(x)))
     }
 }
 
@@ -279,7 +304,7 @@ impl AdaLayerNorm {
     /// # Shapes
     /// `x`: `[B, N, D]`, `temb`: `[B, D]` → `[B, N, D]`.
     pub fn forward(&self, x: Tensor<3>, temb: Tensor<2>) -> Tensor<3> {
-        let e = self.linear.forward(silu(temb)).unsqueeze_dim::<3>(1);
+        let e = self.linear.rows(silu(temb)).unsqueeze_dim::<3>(1);
         let [scale, shift] = e.chunk(2, 2).try_into().expect("two chunks");
         layer_norm(x, 1e-5) * (scale + 1.0) + shift
     }
@@ -307,5 +332,42 @@ impl VlBlock {
         let h = h + self.attn1.forward(n.clone(), n, mask);
         let f = self.ff.forward(self.norm3.forward(h.clone()));
         h + f
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn one_embodiment_is_the_gathered_product() {
+        let device = Device::flex();
+        let layer = CategorySpecificLinear {
+            weight: Param::from_tensor(Tensor::random(
+                [1, 6, 5],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )),
+            bias: Param::from_tensor(Tensor::random(
+                [1, 5],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )),
+        };
+        let x = Tensor::<3>::random([3, 32, 6], Distribution::Normal(0.0, 1.0), &device);
+        let ids = Tensor::<1, Int>::from_ints([0, 0, 0], &device);
+        // The per-sample gather the general path takes.
+        let w = layer.weight.val().select(0, ids.clone());
+        let b = layer
+            .bias
+            .val()
+            .select(0, ids.clone())
+            .unsqueeze_dim::<3>(1);
+        let want = x.clone().matmul(w) + b;
+        let got = layer.forward(x, &ids);
+        assert_eq!(got.dims(), [3, 32, 5]);
+        let diff = (got - want).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-5, "differs by {diff}");
     }
 }

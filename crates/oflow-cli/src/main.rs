@@ -85,6 +85,7 @@ enum DeviceCommand {
 }
 
 fn main() {
+    keep_freed_buffers();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(cmd) => sim_cmd::run(cmd),
@@ -110,6 +111,28 @@ fn main() {
         std::process::exit(1);
     }
 }
+
+/// Keeps freed tensor buffers in the heap instead of handing them back to the kernel.
+///
+/// glibc serves an allocation above its (dynamic) mmap threshold with fresh pages and unmaps
+/// them on free, and trims the heap's top as soon as it passes twice that. A training step or
+/// a rollout allocates and frees hundreds of buffers of a few hundred KiB to a few MiB, so the
+/// process kept faulting in and zeroing new pages: a quarter of stage I's time was system
+/// time (docs/BENCHMARKS.md, "CPU path"). Fixed thresholds (32 MiB, the largest glibc allows
+/// for mmap; 512 MiB of free heap before trimming) keep those buffers for reuse. No result
+/// changes; the peak resident memory of a stage-I run stayed within 5 %.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_buffers() {
+    // SAFETY: mallopt only sets allocator parameters; it runs first in main, before any
+    // thread exists. A rejected value (return 0) leaves glibc's default, which is correct.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_buffers() {}
 
 /// A progress bar on stderr with ETA (hidden when stderr is not a terminal).
 pub(crate) fn progress(len: u64, what: &str) -> indicatif::ProgressBar {

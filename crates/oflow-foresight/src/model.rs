@@ -8,9 +8,10 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::{gelu_approximate, silu};
+use burn::tensor::activation::silu;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use oflow_nn::TIME_SCALE;
+use oflow_nn::activation::gelu_tanh;
 use oflow_nn::attention::{Attention, AttentionConfig, AttentionMask, KeyValue};
 use oflow_nn::embedding::{SinusoidalConfig, TimestepEmbedder, TimestepEmbedderConfig};
 use oflow_nn::init::SeededInit;
@@ -19,6 +20,7 @@ use oflow_nn::rope::{RopeConfig, video_positions};
 use serde::{Deserialize, Serialize};
 
 use crate::ForesightError;
+use oflow_nn::linear::LinearRows;
 
 /// Architecture of the foresight DiT.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -255,7 +257,7 @@ impl DitBlock {
         let [b, f, l, d] = x.dims();
         let m = self
             .ada_ln_modulation
-            .forward(c)
+            .rows(c)
             .unsqueeze_dim::<4>(2)
             .chunk(6, 3);
         let (shift_msa, scale_msa, gate_msa) = (m[0].clone(), m[1].clone(), m[2].clone());
@@ -264,10 +266,7 @@ impl DitBlock {
         let (a, kv) = self.attn.forward(h, Some(rope), mask, past);
         let x = x + gate_msa * a.reshape([b, f, l, d]);
         let h = modulate(layer_norm(x.clone(), eps), shift_mlp, scale_mlp);
-        let h = self
-            .mlp
-            .fc2
-            .forward(gelu_approximate(self.mlp.fc1.forward(h)));
+        let h = self.mlp.fc2.rows(gelu_tanh(self.mlp.fc1.rows(h)));
         (x + gate_mlp * h, kv)
     }
 }
@@ -323,7 +322,7 @@ impl Foresight {
         // One frame attends densely to itself and everything cached: no mask needed.
         let mask =
             (f > 1).then(|| AttentionMask::Allowed(block_causal_mask(past_frames, f, l, &device)));
-        let mut x = self.x_embedder.forward(latents);
+        let mut x = self.x_embedder.rows(latents);
         let mut kvs = Vec::with_capacity(self.blocks.len());
         for (i, block) in self.blocks.iter().enumerate() {
             let (y, kv) = block.forward(
@@ -344,11 +343,11 @@ impl Foresight {
         let m = self
             .final_layer
             .ada_ln_modulation
-            .forward(c)
+            .rows(c)
             .unsqueeze_dim::<4>(2)
             .chunk(2, 3);
         let h = modulate(layer_norm(x, self.config.eps), m[0].clone(), m[1].clone());
-        self.final_layer.linear.forward(h)
+        self.final_layer.linear.rows(h)
     }
 
     /// Velocities of every frame, attending causally across frames.

@@ -5,10 +5,13 @@
 use burn::module::Module;
 use burn::nn::{Linear, RmsNorm, RmsNormConfig};
 use burn::tensor::activation::softmax;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::init::SeededInit;
+use crate::linear::LinearRows;
 use crate::rope::RopeTables;
 
 /// Value added to the scores of forbidden pairs. Finite so a fully masked row cannot produce
@@ -115,6 +118,12 @@ impl AttentionConfig {
 
 /// `softmax(q·kᵀ/√d + mask)·v`.
 ///
+/// Without autodiff (rollouts, evaluation, serving) it runs the backend's fused attention,
+/// which on the CPU backend scales, masks, normalizes and multiplies per head without
+/// materializing the intermediate tensors. Under autodiff it stays the composition of
+/// matmuls and softmax whose backward burn already knows (burn's own autodiff attention is
+/// that composition too, with two extra clamps), so training results do not depend on it.
+///
 /// # Shapes
 /// `q`: `[B, H, Tq, d]`, `k`, `v`: `[B, H, Tk, d]`, mask `[Tq, Tk]` → `[B, H, Tq, d]`.
 pub fn scaled_dot_product(
@@ -123,12 +132,40 @@ pub fn scaled_dot_product(
     v: Tensor<4>,
     mask: Option<&AttentionMask>,
 ) -> Tensor<4> {
+    if !q.is_autodiff() {
+        return fused_scaled_dot_product(q, k, v, mask);
+    }
     let d = q.dims()[3];
     let mut scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (d as f64).sqrt());
     if let Some(mask) = mask {
         scores = scores + mask.additive().unsqueeze::<4>();
     }
     softmax(scores, 3).matmul(v)
+}
+
+/// [`scaled_dot_product`] through `burn::tensor::module::attention`: the mask broadcast over
+/// batch and heads as a `[1, 1, Tq, Tk]` boolean (blocked where not allowed) or additive bias.
+fn fused_scaled_dot_product(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    mask: Option<&AttentionMask>,
+) -> Tensor<4> {
+    let (blocked, bias) = match mask {
+        None => (None, None),
+        Some(AttentionMask::Allowed(allowed)) => {
+            let [tq, tk] = allowed.dims();
+            (
+                Some(allowed.clone().bool_not().reshape([1, 1, tq, tk])),
+                None,
+            )
+        }
+        Some(AttentionMask::Additive(add)) => {
+            let [tq, tk] = add.dims();
+            (None, Some(add.clone().reshape([1, 1, tq, tk])))
+        }
+    };
+    attention(q, k, v, blocked, bias, AttentionModuleOptions::default())
 }
 
 impl Attention {
@@ -153,7 +190,7 @@ impl Attention {
         let [b, t, dim] = x.dims();
         let h = self.heads;
         let hd = dim / h;
-        let qkv = self.qkv.forward(x).reshape([b, t, 3, h, hd]);
+        let qkv = self.qkv.rows(x).reshape([b, t, 3, h, hd]);
         let part = |i: usize| {
             qkv.clone()
                 .slice([0..b, 0..t, i..i + 1, 0..h, 0..hd])
@@ -179,7 +216,7 @@ impl Attention {
         let out = scaled_dot_product(q, all.keys, all.values, mask)
             .swap_dims(1, 2)
             .reshape([b, t, dim]);
-        (self.proj.forward(out), own)
+        (self.proj.rows(out), own)
     }
 }
 
@@ -219,6 +256,41 @@ mod tests {
         let (c, _) = attn.forward(y, None, Some(&bool_mask), None);
         let early = |t: Tensor<3>| t.slice([0..2, 0..3, 0..16]);
         assert_eq!(early(a).into_data(), early(c).into_data());
+    }
+
+    #[test]
+    fn fused_inference_attention_matches_the_training_composition() {
+        let inference = Device::flex();
+        let training = Device::flex().autodiff();
+        let q = Tensor::<4>::random([2, 3, 10, 8], Distribution::Normal(0.0, 1.0), &inference);
+        let k = Tensor::<4>::random([2, 3, 14, 8], Distribution::Normal(0.0, 1.0), &inference);
+        let v = Tensor::<4>::random([2, 3, 14, 8], Distribution::Normal(0.0, 1.0), &inference);
+        // Block-causal over a 4-token past and 10 new tokens; row 0 sees only the past.
+        let allowed: Vec<bool> = (0..10 * 14).map(|i| i % 14 <= 4 + i / 14).collect();
+        let allowed = Tensor::<2, Bool>::from_data(TensorData::new(allowed, [10, 14]), &inference);
+        let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), &training);
+        assert!(!q.is_autodiff() && on(&q).is_autodiff());
+        for mask in [
+            None,
+            Some(AttentionMask::Allowed(allowed.clone())),
+            Some(AttentionMask::Additive(
+                AttentionMask::Allowed(allowed.clone()).additive(),
+            )),
+        ] {
+            let fused = scaled_dot_product(q.clone(), k.clone(), v.clone(), mask.as_ref());
+            let mask_t = mask.as_ref().map(|m| match m {
+                AttentionMask::Allowed(a) => {
+                    AttentionMask::Allowed(Tensor::from_data(a.to_data(), &training))
+                }
+                AttentionMask::Additive(a) => {
+                    AttentionMask::Additive(Tensor::from_data(a.to_data(), &training))
+                }
+            });
+            let composed = scaled_dot_product(on(&q), on(&k), on(&v), mask_t.as_ref());
+            let composed = Tensor::<4>::from_data(composed.to_data(), &inference);
+            let diff = (fused - composed).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "fused and composed attention differ by {diff}");
+        }
     }
 
     #[test]

@@ -13,6 +13,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::init::SeededInit;
+use crate::linear::LinearRows;
 
 /// `[rows·cols, width]` row-major: per axis (row, then column), `amplitude·sin` and
 /// `amplitude·cos` of `π·2^k·(i + 0.5)/n` for `k < width/4`, so the coarsest frequency spans
@@ -136,7 +137,7 @@ impl TimestepEmbedder {
     /// `values`: N scalars (already scaled) → `[N, dim]`.
     pub fn forward(&self, values: &[f32], device: &Device) -> Tensor<2> {
         let f = self.sinusoidal.features(values, device);
-        self.linear_2.forward(silu(self.linear_1.forward(f)))
+        self.linear_2.rows(silu(self.linear_1.rows(f)))
     }
 }
 

@@ -2,7 +2,7 @@
 //! convention ([`flow`]: path, target, time samplers, Euler integration), deterministic noise
 //! ([`noise`]), stable parameter ids for resumable optimizers ([`params`]), the safetensors
 //! plumbing every checkpoint format shares ([`store`]), and the DiT layers ([`embedding`],
-//! [`norm`], [`attention`], [`rope`]) that the foresight model and the action expert are built
+//! [`norm`], [`attention`], [`rope`], [`activation`], [`linear`]) that the foresight model and the action expert are built
 //! from.
 //!
 //! What it does not do: define a model, own a training loop, or read data. Models compose
@@ -26,10 +26,12 @@
 //! assert_eq!(halfway.dims(), [1, 2]);
 //! ```
 
+pub mod activation;
 pub mod attention;
 pub mod embedding;
 pub mod flow;
 pub mod init;
+pub mod linear;
 pub mod noise;
 pub mod norm;
 pub mod params;

@@ -279,6 +279,12 @@ impl Policy {
         &self.encoder
     }
 
+    /// What turns latents into the head's VL and object tokens (the frozen foresight and
+    /// factorizer included), for callers that inspect a variant's object tokens.
+    pub fn conditioner(&self) -> &Conditioner {
+        &self.conditioner
+    }
+
     /// The image size `[height, width]` the policy needs, for encoders that take pixels as
     /// they are (pixel-patch, and a DINOv2 whose preprocessing neither resizes nor crops, as
     /// a stage-0 encoder's: the training grid times the patch side); `None` for encoders that

@@ -13,6 +13,7 @@ use oflow_encoder::{EncoderSpec, ImageEncoder, PixelPatchConfig, RgbRef};
 use oflow_factorization::FactorizerConfig;
 use oflow_foresight::{ForesightConfig, RolloutConfig};
 use oflow_latents::{EncodeOptions, LatentCache, LatentDtype, encode_dataset};
+use oflow_nn::noise::{Stream, rng_for};
 use oflow_policy::checkpoint;
 use oflow_policy::{LoadOptions, Policy, PolicyError, PolicyInput, Variant};
 use oflow_trainer::rollouts::write_rollouts;
@@ -1052,10 +1053,45 @@ fn a_foresight_history_reads_earlier_frames_at_stage_ones_stride() {
         policy.infer(&[input], 3).unwrap().actions.remove(0)
     };
     assert_eq!(with(&a), with(&a), "the same inputs give the same chunk");
-    assert_ne!(
-        with(&a),
-        with(&b),
-        "the earlier frame must reach the rollout"
+    // The earlier frame reaches the rollout. The chunk alone cannot show it: after 12 steps
+    // the zero-initialized branch moves it by a float rounding at most, and the setup's
+    // briefly trained stage I leans on the current frame. So the check is made on the
+    // predicted frames, over all their values.
+    let predicted = |earlier: &[u8]| {
+        let images = [
+            RgbRef {
+                width: SIDE as u32,
+                height: SIDE as u32,
+                data: earlier,
+            },
+            RgbRef {
+                width: SIDE as u32,
+                height: SIDE as u32,
+                data: &current,
+            },
+        ];
+        let latents = policy.encoder().encode(&images, &device).unwrap();
+        let [_, l, ch] = latents.dims();
+        policy
+            .conditioner()
+            .foresight()
+            .expect("oflow rolls the foresight out")
+            .rollout_history(
+                latents.reshape([1, 2, l, ch]),
+                &mut rng_for(3, 0, Stream::Sampling),
+            )
+            .unwrap()
+    };
+    let (pa, pb) = (predicted(&a), predicted(&b));
+    assert_eq!(
+        pa.clone().into_data(),
+        predicted(&a).into_data(),
+        "the same history gives the same rollout"
+    );
+    let moved = (pa - pb).abs().max().into_scalar::<f32>();
+    assert!(
+        moved > 0.0,
+        "the earlier frame must reach the rollout: the predicted frames did not move"
     );
     let e = policy
         .infer(&[push_input(&current)], 3)

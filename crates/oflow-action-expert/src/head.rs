@@ -653,11 +653,10 @@ mod tests {
                 .is_ok()
         );
         for bad in [[0, 2], [-1, 0]] {
-            let e = head
-                .condition(vl(), None, state(), ids(bad), None)
-                .err()
-                .expect("an id outside 0..2 is refused")
-                .to_string();
+            let Err(e) = head.condition(vl(), None, state(), ids(bad), None) else {
+                panic!("the ids {bad:?} are outside 0..2 and must be refused");
+            };
+            let e = e.to_string();
             assert!(
                 e.contains("embodiment id") && e.contains("0..2 (max_num_embodiments)"),
                 "{e}"

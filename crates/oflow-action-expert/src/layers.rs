@@ -12,6 +12,7 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use oflow_nn::activation::gelu_tanh;
+use oflow_nn::attention::fused_attention_applies;
 use oflow_nn::init::SeededInit;
 use oflow_nn::linear::LinearRows;
 use oflow_nn::norm::layer_norm;
@@ -225,9 +226,9 @@ impl Attention {
         mask: Option<&Tensor<2, Bool>>,
     ) -> Tensor<3> {
         let [b, h, n, d] = q.dims();
-        if !q.is_autodiff() {
-            // Inference: the backend's fused attention (no score tensors materialized).
-            // Training keeps the composition below, whose backward burn knows.
+        if fused_attention_applies(&q.device()) {
+            // CPU inference: burn-flex's fused attention (no score tensors materialized).
+            // Training and the GPU backends keep the composition below.
             let blocked = mask.map(|mask| {
                 let nk = mask.dims()[1];
                 mask.clone().bool_not().reshape([b, 1, 1, nk])

@@ -118,11 +118,12 @@ impl AttentionConfig {
 
 /// `softmax(q·kᵀ/√d + mask)·v`.
 ///
-/// Without autodiff (rollouts, evaluation, serving) it runs the backend's fused attention,
-/// which on the CPU backend scales, masks, normalizes and multiplies per head without
-/// materializing the intermediate tensors. Under autodiff it stays the composition of
-/// matmuls and softmax whose backward burn already knows (burn's own autodiff attention is
-/// that composition too, with two extra clamps), so training results do not depend on it.
+/// On the CPU backend without autodiff (rollouts, evaluation, serving) it runs burn-flex's
+/// fused attention, which scales, masks, normalizes and multiplies per head without
+/// materializing the intermediate tensors ([`fused_attention_applies`]). Under autodiff, and
+/// on the GPU backends, it stays the composition of matmuls and softmax whose backward burn
+/// knows (burn's own autodiff attention is that composition too, with two extra clamps), so
+/// training results do not depend on it.
 ///
 /// # Shapes
 /// `q`: `[B, H, Tq, d]`, `k`, `v`: `[B, H, Tk, d]`, mask `[Tq, Tk]` → `[B, H, Tq, d]`.
@@ -132,7 +133,7 @@ pub fn scaled_dot_product(
     v: Tensor<4>,
     mask: Option<&AttentionMask>,
 ) -> Tensor<4> {
-    if !q.is_autodiff() {
+    if fused_attention_applies(&q.device()) {
         return fused_scaled_dot_product(q, k, v, mask);
     }
     let d = q.dims()[3];
@@ -141,6 +142,16 @@ pub fn scaled_dot_product(
         scores = scores + mask.additive().unsqueeze::<4>();
     }
     softmax(scores, 3).matmul(v)
+}
+
+/// Whether attention on `device` takes burn's fused kernel: the CPU backend (flex) without
+/// autodiff, where the kernel is measured (docs/BENCHMARKS.md, "The CPU path") and tested
+/// against the composition with this project's broadcast `[1, 1, Tq, Tk]` masks. An autodiff
+/// device needs the composition's backward; the cubecl backends' flash kernel is not
+/// checked against those masks here, so they keep the composition.
+pub fn fused_attention_applies(device: &Device) -> bool {
+    // Device equality ignores autodiff, hence the two checks.
+    !device.is_autodiff() && *device == Device::flex()
 }
 
 /// [`scaled_dot_product`] through `burn::tensor::module::attention`: the mask broadcast over
@@ -269,7 +280,7 @@ mod tests {
         let allowed: Vec<bool> = (0..10 * 14).map(|i| i % 14 <= 4 + i / 14).collect();
         let allowed = Tensor::<2, Bool>::from_data(TensorData::new(allowed, [10, 14]), &inference);
         let on = |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), &training);
-        assert!(!q.is_autodiff() && on(&q).is_autodiff());
+        assert!(fused_attention_applies(&inference) && !fused_attention_applies(&training));
         for mask in [
             None,
             Some(AttentionMask::Allowed(allowed.clone())),

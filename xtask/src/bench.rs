@@ -1,6 +1,7 @@
 //! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|soak|all> [ARGS]`:
 //! release-build benchmarks (ARGS go to the bench binary: `bench server POLICY`,
-//! `bench soak POLICY [--minutes N] [--clients N]`). Each is a `harness = false` bench target
+//! `bench soak POLICY [--minutes N] [--clients N]`, `bench foresight --config FILE [--batch B]
+//! [--frames F] [--history H] [--reps N] --json`). Each is a `harness = false` bench target
 //! that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the machine it ran on.
 //! `soak` drives the release `oflow serve` as a process (built first) for 10 minutes by
 //! default, so `all` leaves it out.

@@ -3,7 +3,15 @@
 //! prediction (H = 1 history frame, M = 4 frames, T = 4 Euler steps) with and without the KV
 //! cache, at the smoke size and the paper size (random weights with the real shapes). Run with
 //! `cargo xtask bench foresight` (release build).
+//!
+//! `cargo xtask bench foresight --config FILE [--batch B] [--frames F] [--history H] [--reps N]
+//! --json` times one model instead: `FILE` is a stage-I config, or only its `[model]` and
+//! `[rollout]` tables (`configs/bench/foresight-d256.toml`). It prints one JSON line with the
+//! median of N timed runs after one warm-up (`train_step_s`: a training step on a B × F tube;
+//! `rollout_cache_s`, `rollout_nocache_s`: an M-frame, T-step rollout from H history frames,
+//! M and T from `[rollout]`, batch 1).
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -27,7 +35,171 @@ fn smoke() -> ForesightConfig {
     }
 }
 
+/// The tables of a stage-I config the shape bench reads; the others are ignored.
+#[derive(serde::Deserialize)]
+struct ShapeFile {
+    model: ForesightConfig,
+    #[serde(default)]
+    rollout: RolloutConfig,
+}
+
+/// `--config FILE` and the shape it is timed at.
+struct ShapeArgs {
+    config: PathBuf,
+    batch: usize,
+    frames: usize,
+    history: usize,
+    reps: usize,
+}
+
+/// `None` without `--config` (the default tables); an error names the bad argument.
+fn parse_args() -> Result<Option<ShapeArgs>, String> {
+    let mut args = std::env::args().skip(1);
+    let (mut config, mut json) = (None, false);
+    let (mut batch, mut frames, mut history, mut reps) = (8, 10, 6, 5);
+    while let Some(arg) = args.next() {
+        let mut number = |name: &str| -> Result<usize, String> {
+            let v = args.next().ok_or(format!("{name} needs a value"))?;
+            match v.parse::<usize>() {
+                Ok(n) if n > 0 => Ok(n),
+                _ => Err(format!("{name} {v}: expected a positive integer")),
+            }
+        };
+        match arg.as_str() {
+            // cargo bench passes --bench to harness-less targets.
+            "--bench" => {}
+            "--json" => json = true,
+            "--config" => config = Some(PathBuf::from(args.next().ok_or("--config needs a file")?)),
+            "--batch" => batch = number("--batch")?,
+            "--frames" => frames = number("--frames")?,
+            "--history" => history = number("--history")?,
+            "--reps" => reps = number("--reps")?,
+            other => return Err(format!("unknown argument '{other}'")),
+        }
+    }
+    match (config, json) {
+        (None, false) => Ok(None),
+        (Some(config), true) => Ok(Some(ShapeArgs {
+            config,
+            batch,
+            frames,
+            history,
+            reps,
+        })),
+        (Some(_), false) => Err("--config prints JSON only: add --json".into()),
+        (None, true) => Err("--json needs --config FILE".into()),
+    }
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    let n = xs.len();
+    if n % 2 == 1 {
+        xs[n / 2]
+    } else {
+        (xs[n / 2 - 1] + xs[n / 2]) / 2.0
+    }
+}
+
+/// One warm-up, then the median of `reps` timed calls.
+fn timed(reps: usize, mut run: impl FnMut()) -> f64 {
+    run();
+    median(
+        (0..reps)
+            .map(|_| {
+                let start = Instant::now();
+                run();
+                start.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
+    let text = std::fs::read_to_string(&args.config)
+        .map_err(|e| format!("{}: {e}", args.config.display()))?;
+    let file: ShapeFile =
+        toml::from_str(&text).map_err(|e| format!("{}: {e}", args.config.display()))?;
+    let (config, rollout) = (file.model, file.rollout);
+    let device = Device::flex();
+    let train_device = device.clone().autodiff();
+    let l = config.tokens_per_frame();
+    let mut model = Some(
+        config
+            .init(&train_device)
+            .map_err(|e| format!("{}: [model]: {e}", args.config.display()))?,
+    );
+    let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();
+    let tube = Tensor::<4>::random(
+        [args.batch, args.frames, l, config.latent_dim],
+        Distribution::Normal(0.0, 1.0),
+        &train_device,
+    );
+    let objective = DiffusionForcing::default();
+    let mut s = 0u64;
+    let train_step_s = timed(args.reps, || {
+        let m = model.take().expect("put back after every step");
+        let (loss, _) = objective.loss(&m, tube.clone(), 0, s).unwrap();
+        let grads = GradientsParams::from_grads(loss.backward(), &m);
+        model = Some(optim.step(1e-4, m, grads));
+        s += 1;
+    });
+    let model = config.init(&device).unwrap();
+    let history = Tensor::<4>::random(
+        [1, args.history, l, config.latent_dim],
+        Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let rollout_s = |kv_cache: bool| {
+        let settings = RolloutConfig {
+            kv_cache,
+            ..rollout
+        };
+        timed(args.reps, || {
+            let out = model
+                .rollout(
+                    history.clone(),
+                    &settings,
+                    &mut rng_for(0, 0, Stream::Sampling),
+                )
+                .unwrap();
+            let _: f32 = out.sum().into_scalar();
+        })
+    };
+    let (rollout_cache_s, rollout_nocache_s) = (rollout_s(true), rollout_s(false));
+    println!(
+        "{}",
+        serde_json::json!({
+            "config": args.config.display().to_string(),
+            "batch": args.batch,
+            "frames": args.frames,
+            "history": args.history,
+            "rollout_frames": rollout.frames,
+            "rollout_steps": rollout.steps,
+            "reps": args.reps,
+            "train_step_s": train_step_s,
+            "rollout_cache_s": rollout_cache_s,
+            "rollout_nocache_s": rollout_nocache_s,
+        })
+    );
+    Ok(())
+}
+
 fn main() {
+    match parse_args() {
+        Ok(None) => {}
+        Ok(Some(args)) => {
+            if let Err(e) = shape_bench(&args) {
+                eprintln!("error: {e}");
+                std::process::exit(1);
+            }
+            return;
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    }
     let device = Device::flex();
     println!("| size | params | tube (B x F) | step s | frames/s | tokens/s |");
     println!("|---|---|---|---|---|---|");

@@ -52,8 +52,10 @@ const PERTURBATIONS: [&str; 7] = [
 ];
 /// Fine-tuning steps of every variant (matched, as in the paper's comparison).
 const FINETUNE_STEPS: u64 = 1500;
-/// Fine-tuning learning rate (GR00T's; the base trains from scratch at the config's).
-const FINETUNE_LR: &str = "1e-4";
+/// Fine-tuning learning rate of the base's parameters, chosen on the validation seeds (GR00T's
+/// 1e-4 cost the base 4 points there; docs/BENCHMARKS.md, "A gentler fine-tune keeps the
+/// base"). The object branch keeps 1e-4 (`[train] branch_lr` in configs/demo-policy.toml).
+const FINETUNE_LR: &str = "3e-5";
 /// Steps of the timing-only run without prototype precomputation.
 const TIMING_STEPS: u64 = 100;
 /// Episodes per task and perturbation in `--robustness`.
@@ -1265,7 +1267,8 @@ fn report(
          stand-in (pooled encoder tokens and hashed instruction words: not a language model, \
          so language-perturbation results reflect the stand-in), a 4-block action expert of \
          width 128 (`configs/demo-policy.toml`). Every variant is fine-tuned for the same \
-         number of steps ({FINETUNE_STEPS}, lr {FINETUNE_LR}) from one `plain` base, the \
+         number of steps ({FINETUNE_STEPS}, lr {FINETUNE_LR}, the object branch at the \
+         config's `branch_lr`) from one `plain` base, the \
          stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
          {base_steps} steps in all on {BASE_EPISODES_PER_TASK} demonstrations per task \
          (`configs/base-policy.toml`, then its continuations `configs/base-policy-continue.toml`, `-words.toml` and `-words-anneal.toml`). The fine-tuned `plain` is the control for the extra \

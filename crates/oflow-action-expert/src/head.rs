@@ -13,6 +13,7 @@ use burn::nn::{Embedding, LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::silu;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use oflow_nn::init::SeededInit;
+use oflow_nn::linear::LinearRows;
 use oflow_nn::norm::layer_norm;
 use serde::{Deserialize, Serialize};
 
@@ -21,7 +22,6 @@ use crate::layers::{
     AdaLayerNorm, Attention, CategorySpecificMlp, FeedForward, MultiEmbodimentActionEncoder,
     VlBlock, bucket_sinusoid,
 };
-use oflow_nn::linear::LinearRows;
 
 /// Sizes of the head. Defaults are GR00T-N1.5-3B's; a config file names only what differs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -14,9 +14,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Distribution, Tensor};
-use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig};
+use oflow_foresight::{DiffusionForcing, Foresight, ForesightConfig, RolloutConfig};
 use oflow_nn::noise::{Stream, rng_for};
 
 /// The model of `configs/smoke.toml` (batch 7 below, as there).
@@ -115,6 +115,31 @@ fn timed(reps: usize, mut run: impl FnMut()) -> f64 {
     )
 }
 
+/// One Diffusion-Forcing training step (loss, backward, AdamW update) on `tube`.
+fn train_step(
+    objective: &DiffusionForcing,
+    optim: &mut ModuleOptimizer,
+    model: Foresight,
+    tube: &Tensor<4>,
+    step: u64,
+) -> Foresight {
+    let (loss, _) = objective.loss(&model, tube.clone(), 0, step).unwrap();
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    optim.step(1e-4, model, grads)
+}
+
+/// One rollout from `history`, read back so its work is done before the clock stops.
+fn roll_out(model: &Foresight, history: &Tensor<4>, settings: &RolloutConfig) {
+    let out = model
+        .rollout(
+            history.clone(),
+            settings,
+            &mut rng_for(0, 0, Stream::Sampling),
+        )
+        .unwrap();
+    let _: f32 = out.sum().into_scalar();
+}
+
 fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
     let text = std::fs::read_to_string(&args.config)
         .map_err(|e| format!("{}: {e}", args.config.display()))?;
@@ -139,9 +164,7 @@ fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
     let mut s = 0u64;
     let train_step_s = timed(args.reps, || {
         let m = model.take().expect("put back after every step");
-        let (loss, _) = objective.loss(&m, tube.clone(), 0, s).unwrap();
-        let grads = GradientsParams::from_grads(loss.backward(), &m);
-        model = Some(optim.step(1e-4, m, grads));
+        model = Some(train_step(&objective, &mut optim, m, &tube, s));
         s += 1;
     });
     let model = config.init(&device).unwrap();
@@ -155,16 +178,7 @@ fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
             kv_cache,
             ..rollout
         };
-        timed(args.reps, || {
-            let out = model
-                .rollout(
-                    history.clone(),
-                    &settings,
-                    &mut rng_for(0, 0, Stream::Sampling),
-                )
-                .unwrap();
-            let _: f32 = out.sum().into_scalar();
-        })
+        timed(args.reps, || roll_out(&model, &history, &settings))
     };
     let (rollout_cache_s, rollout_nocache_s) = (rollout_s(true), rollout_s(false));
     println!(
@@ -219,11 +233,8 @@ fn main() {
             &train_device,
         );
         let objective = DiffusionForcing::default();
-        let mut step = |model: oflow_foresight::Foresight, s: u64| {
-            let (loss, _) = objective.loss(&model, tube.clone(), 0, s).unwrap();
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            optim.step(1e-4, model, grads)
-        };
+        let mut step =
+            |model: Foresight, s: u64| train_step(&objective, &mut optim, model, &tube, s);
         model = step(model, 0); // warm-up
         let start = Instant::now();
         for s in 0..*reps {
@@ -255,16 +266,7 @@ fn main() {
                 kv_cache,
             };
             let reps = if *name == "paper" { 1 } else { 10 };
-            let run = || {
-                let out = model
-                    .rollout(
-                        history.clone(),
-                        &rollout,
-                        &mut rng_for(0, 0, Stream::Sampling),
-                    )
-                    .unwrap();
-                let _: f32 = out.sum().into_scalar();
-            };
+            let run = || roll_out(&model, &history, &rollout);
             run();
             let start = Instant::now();
             for _ in 0..reps {

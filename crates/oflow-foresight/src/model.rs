@@ -15,12 +15,12 @@ use oflow_nn::activation::gelu_tanh;
 use oflow_nn::attention::{Attention, AttentionConfig, AttentionMask, KeyValue};
 use oflow_nn::embedding::{SinusoidalConfig, TimestepEmbedder, TimestepEmbedderConfig};
 use oflow_nn::init::SeededInit;
+use oflow_nn::linear::LinearRows;
 use oflow_nn::norm::{layer_norm, modulate};
 use oflow_nn::rope::{RopeConfig, video_positions};
 use serde::{Deserialize, Serialize};
 
 use crate::ForesightError;
-use oflow_nn::linear::LinearRows;
 
 /// Architecture of the foresight DiT.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -27,7 +27,6 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use oflow_latents::{LatentDtype, ShardReader, ShardWriter};
-
 use oflow_policy::{Conditioner, PolicySpec};
 
 use crate::TrainError;

@@ -1,10 +1,12 @@
-//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|soak|all> [ARGS]`:
+//! `cargo xtask bench <sim|data|encoder|foresight|factorization|policy|server|soak|vs-torch|all>
+//! [ARGS]`:
 //! release-build benchmarks (ARGS go to the bench binary: `bench server POLICY`,
 //! `bench soak POLICY [--minutes N] [--clients N]`, `bench foresight --config FILE [--batch B]
 //! [--frames F] [--history H] [--reps N] --json`). Each is a `harness = false` bench target
 //! that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the machine it ran on.
 //! `soak` drives the release `oflow serve` as a process (built first) for 10 minutes by
-//! default, so `all` leaves it out.
+//! default, so `all` leaves it out, as it does `vs-torch` (its own module: the foresight DiT,
+//! the action expert and DINOv2-B against PyTorch references, which need a 5.6 GB venv).
 
 use std::ffi::OsString;
 
@@ -14,6 +16,9 @@ use crate::{cargo, phase, run_cmd};
 
 pub fn run(args: &[String]) -> Result<()> {
     let which = args.first().map(String::as_str).unwrap_or("all");
+    if which == "vs-torch" {
+        return crate::vs_torch::run(&args[1..]);
+    }
     let targets: &[(&str, &str)] = match which {
         "sim" => &[("oflow-sim", "sim")],
         "data" => &[("oflow-data", "data")],
@@ -34,7 +39,7 @@ pub fn run(args: &[String]) -> Result<()> {
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak, vs-torch or all"
             )
         }
     };

@@ -777,7 +777,7 @@ pub(crate) fn write_encoder_of(config: &Path, path: &Path) -> Result<()> {
 
 /// `config` (a stage-I config) with its `[encoder]` replaced by the one in `encoder`, written
 /// to `out`; a relative dataset or cache path of `config` is made absolute.
-fn with_encoder(config: &Path, encoder: &Path, out: &Path) -> Result<()> {
+pub(crate) fn with_encoder(config: &Path, encoder: &Path, out: &Path) -> Result<()> {
     let mut value: toml::Value = toml::from_str(&std::fs::read_to_string(config)?)?;
     value["encoder"] = encoder_table(encoder)?;
     if let Some(data) = value.get_mut("data").and_then(|d| d.as_table_mut()) {

@@ -9,6 +9,7 @@ mod metaworld;
 mod serve;
 mod test;
 mod train;
+mod vs_torch;
 
 use std::process::Command;
 use std::time::Instant;
@@ -46,11 +47,11 @@ fn run() -> Result<()> {
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
                  openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
-                 bench <sim|data|encoder|foresight|factorization|policy|server|soak|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand; soak POLICY [--minutes N]: oflow serve under 16 clients)\n  \
+                 bench <sim|data|encoder|foresight|factorization|policy|server|soak|vs-torch|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand; soak POLICY [--minutes N]: oflow serve under 16 clients; vs-torch [--config FILE] [--head-config FILE]: the foresight DiT, the action expert and DINOv2-B against PyTorch eager references, same shapes and threads, after a parity check)\n  \
                  fuzz [--minutes N]     the fuzz harnesses' long run (default 10 minutes; `test` runs a short pass)\n  \
                  demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-base] [--retrain-encoder]  the main job: data, stage I, every variant fine-tuned from the shipped plain base, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-base: the base trained afresh; --retrain-encoder: stage 0 afresh instead of the shipped encoder, and with it the base)\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
-                 metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--python PY]  the MetaWorld benchmark (resumable): collect, train, evaluate through oflow serve\n  \
+                 metaworld [--run-dir DIR] [--episodes N] [--eval-episodes N] [--validation] [--python PY]  the MetaWorld benchmark (resumable): collect, stage 0, train, evaluate through oflow serve on the test seeds (--validation: the validation seeds), paired statistics\n  \
                  train-base [--run-dir DIR] [--continue-from FILE] [--install]  the plain base the demo fine-tunes from: 600 demonstrations per task, configs/base-policy.toml, then base-policy-continue.toml, base-policy-words.toml and base-policy-words-anneal.toml each from the last (--continue-from: skip the first phase and continue FILE; --install: write it to configs/policies/ and print its SHA-256)\n  \
                  train-encoder --config FILE [--dataset DIR] [--run-dir DIR] [--resume]  stage 0: a DINOv2-architecture encoder by masked-image modelling on the frames\n  \
                  train-foresight --config FILE [--run-dir DIR] [--resume]  stage I: data, latent cache, training\n  \

@@ -256,13 +256,21 @@ impl Dinov2Config {
         } else {
             "Dinov2Model"
         };
+        // transformers declares `mlp_ratio: int` and its strict config check (5.x) refuses
+        // `4.0`; a fractional ratio stays a float, which only this crate reads.
+        let mlp_ratio: serde_json::Value =
+            if self.mlp_ratio.fract() == 0.0 && (1.0..=65536.0).contains(&self.mlp_ratio) {
+                (self.mlp_ratio as u64).into()
+            } else {
+                self.mlp_ratio.into()
+            };
         let mut v = serde_json::json!({
             "architectures": [architectures],
             "model_type": self.model_type,
             "hidden_size": self.hidden_size,
             "num_hidden_layers": self.num_hidden_layers,
             "num_attention_heads": self.num_attention_heads,
-            "mlp_ratio": self.mlp_ratio,
+            "mlp_ratio": mlp_ratio,
             "hidden_act": "gelu",
             "hidden_dropout_prob": 0.0,
             "attention_probs_dropout_prob": 0.0,

@@ -143,6 +143,30 @@ mod tests {
     }
 
     #[test]
+    fn the_written_config_types_mlp_ratio_as_transformers_does() {
+        // transformers 5 validates config fields by type and refuses `"mlp_ratio": 4.0`.
+        let json: serde_json::Value = serde_json::from_str(&tiny().to_hf_json()).unwrap();
+        assert!(json["mlp_ratio"].is_u64(), "{}", json["mlp_ratio"]);
+        assert_eq!(json["mlp_ratio"], 2);
+        let fractional = Dinov2Config {
+            mlp_ratio: 2.5,
+            ..tiny()
+        };
+        let json: serde_json::Value = serde_json::from_str(&fractional.to_hf_json()).unwrap();
+        assert_eq!(json["mlp_ratio"].as_f64(), Some(2.5));
+        assert_eq!(
+            Dinov2Config::from_hf_json(&fractional.to_hf_json()).unwrap(),
+            fractional
+        );
+        // The shipped stage-0 encoder's config.json is what this writes.
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs/encoders/sim-mim/config.json");
+        let text = std::fs::read_to_string(&shipped).unwrap();
+        let config = Dinov2Config::from_hf_json(&text).unwrap();
+        assert_eq!(text, config.to_hf_json(), "{}", shipped.display());
+    }
+
+    #[test]
     fn seeded_weights_round_trip_through_the_hf_folder() {
         let device = Device::flex();
         let config = tiny();

@@ -10,13 +10,22 @@
 //! median of N timed runs after one warm-up (`train_step_s`: a training step on a B × F tube;
 //! `rollout_cache_s`, `rollout_nocache_s`: an M-frame, T-step rollout from H history frames,
 //! M and T from `[rollout]`, batch 1).
+//!
+//! With `--export DIR` as well it first writes what the PyTorch reference
+//! (`benches/python/foresight_torch.py`) needs to check that it computes the same function:
+//! `DIR/foresight.safetensors` (this model's parameters, perturbed away from the zero-initialized
+//! adaLN and output layers so that every weight matters; burn's key names and `[in, out]`
+//! linear layout) and `DIR/parity.safetensors` (inputs and this model's outputs: a block-causal
+//! forward over three frames, and one KV-cached velocity after two clean frames).
 
 use std::path::PathBuf;
 use std::time::Instant;
 
+use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Distribution, Tensor};
 use oflow_foresight::{DiffusionForcing, Foresight, ForesightConfig, RolloutConfig};
+use oflow_nn::bench::{Perturb, median_time, named, write_f32_safetensors};
 use oflow_nn::noise::{Stream, rng_for};
 
 /// The model of `configs/smoke.toml` (batch 7 below, as there).
@@ -50,12 +59,13 @@ struct ShapeArgs {
     frames: usize,
     history: usize,
     reps: usize,
+    export: Option<PathBuf>,
 }
 
 /// `None` without `--config` (the default tables); an error names the bad argument.
 fn parse_args() -> Result<Option<ShapeArgs>, String> {
     let mut args = std::env::args().skip(1);
-    let (mut config, mut json) = (None, false);
+    let (mut config, mut json, mut export) = (None, false, None);
     let (mut batch, mut frames, mut history, mut reps) = (8, 10, 6, 5);
     while let Some(arg) = args.next() {
         let mut number = |name: &str| -> Result<usize, String> {
@@ -74,6 +84,9 @@ fn parse_args() -> Result<Option<ShapeArgs>, String> {
             "--frames" => frames = number("--frames")?,
             "--history" => history = number("--history")?,
             "--reps" => reps = number("--reps")?,
+            "--export" => {
+                export = Some(PathBuf::from(args.next().ok_or("--export needs a folder")?))
+            }
             other => return Err(format!("unknown argument '{other}'")),
         }
     }
@@ -85,34 +98,11 @@ fn parse_args() -> Result<Option<ShapeArgs>, String> {
             frames,
             history,
             reps,
+            export,
         })),
         (Some(_), false) => Err("--config prints JSON only: add --json".into()),
         (None, true) => Err("--json needs --config FILE".into()),
     }
-}
-
-fn median(mut xs: Vec<f64>) -> f64 {
-    xs.sort_by(f64::total_cmp);
-    let n = xs.len();
-    if n % 2 == 1 {
-        xs[n / 2]
-    } else {
-        (xs[n / 2 - 1] + xs[n / 2]) / 2.0
-    }
-}
-
-/// One warm-up, then the median of `reps` timed calls.
-fn timed(reps: usize, mut run: impl FnMut()) -> f64 {
-    run();
-    median(
-        (0..reps)
-            .map(|_| {
-                let start = Instant::now();
-                run();
-                start.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
 }
 
 /// One Diffusion-Forcing training step (loss, backward, AdamW update) on `tube`.
@@ -140,12 +130,55 @@ fn roll_out(model: &Foresight, history: &Tensor<4>, settings: &RolloutConfig) {
     let _: f32 = out.sum().into_scalar();
 }
 
+/// The parity files for the PyTorch reference (see the crate docs above).
+fn export(config: &ForesightConfig, dir: &std::path::Path) -> Result<(), String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let device = Device::flex();
+    let model = config
+        .init(&device)
+        .map_err(|e| e.to_string())?
+        .map(&mut Perturb(0.05));
+    let weights = oflow_nn::store::to_safetensors(&model, &Default::default(), &[])?;
+    let path = dir.join("foresight.safetensors");
+    std::fs::write(&path, weights).map_err(|e| format!("{}: {e}", path.display()))?;
+    let (l, c) = (config.tokens_per_frame(), config.latent_dim);
+    let normal =
+        |dims: [usize; 4]| Tensor::<4>::random(dims, Distribution::Normal(0.0, 1.0), &device);
+    let latents = normal([2, 3, l, c]);
+    let times = [0.3f32, 1.0, 0.7, 1.0, 0.2, 0.9];
+    let velocity = model
+        .forward(latents.clone(), &times)
+        .map_err(|e| e.to_string())?;
+    let history = normal([1, 2, l, c]);
+    let noisy = normal([1, 1, l, c]);
+    let t = 0.25f32;
+    let cache = model
+        .extend_cache(None, history.clone())
+        .map_err(|e| e.to_string())?;
+    let cached = model
+        .velocity_cached(&cache, noisy.clone(), t)
+        .map_err(|e| e.to_string())?;
+    let tensors = [
+        named("latents", latents),
+        named("velocity", velocity),
+        named("history", history),
+        named("noisy", noisy),
+        named("cached_velocity", cached),
+        ("times".to_string(), vec![times.len()], times.to_vec()),
+        ("cached_t".to_string(), vec![1], vec![t]),
+    ];
+    write_f32_safetensors(&dir.join("parity.safetensors"), &tensors)
+}
+
 fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
     let text = std::fs::read_to_string(&args.config)
         .map_err(|e| format!("{}: {e}", args.config.display()))?;
     let file: ShapeFile =
         toml::from_str(&text).map_err(|e| format!("{}: {e}", args.config.display()))?;
     let (config, rollout) = (file.model, file.rollout);
+    if let Some(dir) = &args.export {
+        export(&config, dir)?;
+    }
     let device = Device::flex();
     let train_device = device.clone().autodiff();
     let l = config.tokens_per_frame();
@@ -162,7 +195,7 @@ fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
     );
     let objective = DiffusionForcing::default();
     let mut s = 0u64;
-    let train_step_s = timed(args.reps, || {
+    let train_step_s = median_time(args.reps, || {
         let m = model.take().expect("put back after every step");
         model = Some(train_step(&objective, &mut optim, m, &tube, s));
         s += 1;
@@ -178,7 +211,7 @@ fn shape_bench(args: &ShapeArgs) -> Result<(), String> {
             kv_cache,
             ..rollout
         };
-        timed(args.reps, || roll_out(&model, &history, &settings))
+        median_time(args.reps, || roll_out(&model, &history, &settings))
     };
     let (rollout_cache_s, rollout_nocache_s) = (rollout_s(true), rollout_s(false));
     println!(

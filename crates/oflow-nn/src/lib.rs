@@ -1,7 +1,8 @@
 //! Neural building blocks shared by oflow's models: the project's single flow-matching
 //! convention ([`flow`]: path, target, time samplers, Euler integration), deterministic noise
 //! ([`noise`]), stable parameter ids for resumable optimizers ([`params`]), the safetensors
-//! plumbing every checkpoint format shares ([`store`]), and the DiT layers ([`embedding`],
+//! plumbing every checkpoint format shares ([`store`]), what the bench targets share ([`bench`](mod@bench):
+//! median timing, parameter perturbation, f32 tensor files), and the DiT layers ([`embedding`],
 //! [`norm`], [`attention`], [`rope`], [`activation`], [`linear`]) that the foresight model and the action expert are built
 //! from.
 //!
@@ -28,6 +29,7 @@
 
 pub mod activation;
 pub mod attention;
+pub mod bench;
 pub mod embedding;
 pub mod flow;
 pub mod init;

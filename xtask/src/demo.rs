@@ -1018,12 +1018,18 @@ fn compare(evals: &Evals, other: &str, axes: &[Option<&str>], tasks: &[&str]) ->
         a.extend(wa);
         b.extend(wb);
     }
-    let p = oflow_core::eval::paired(&a, &b);
-    Ok(json!({
+    Ok(paired_json(&a, &b))
+}
+
+/// `oflow`'s outcomes `a` against another variant's `b` on the same episodes, in order: the
+/// counts of each kind of episode and the exact McNemar p (a `paired` cell of results.json).
+pub(crate) fn paired_json(a: &[bool], b: &[bool]) -> Value {
+    let p = oflow_core::eval::paired(a, b);
+    json!({
         "episodes": a.len(),
         "oflow_only": p.a_only, "other_only": p.b_only, "both": p.both, "neither": p.neither,
         "mcnemar_p": p.p_value,
-    }))
+    })
 }
 
 /// The `paired` section of results.json: `oflow` against every baseline, overall and per task,
@@ -1125,7 +1131,7 @@ fn masks_section(masks: &Value) -> String {
 }
 
 /// One paired comparison as table cells: "a / b" episodes won by each side, and p.
-fn paired_cells(v: &Value) -> String {
+pub(crate) fn paired_cells(v: &Value) -> String {
     format!(
         " {} / {} | {:.3} |",
         v["oflow_only"],

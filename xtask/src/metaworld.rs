@@ -31,8 +31,8 @@ use oflow_viz::{Bar, BarChart, categorical};
 use serde_json::{Value, json};
 
 use crate::demo::{
-    Progress, ci, encode_dataset, pct, plain_base_cmd, read_json, run_parallel, with_encoder,
-    write_encoder_of,
+    Progress, ci, encode_dataset, paired_cells, paired_json, pct, plain_base_cmd, read_json,
+    run_parallel, with_encoder, write_encoder_of,
 };
 use crate::serve::Served;
 use crate::{cargo, oflow_bin, phase, root, run_cmd};
@@ -49,12 +49,15 @@ const VARIANTS: [&str; 2] = ["oflow", "no-foresight"];
 /// (configs/demo-policy.toml: 1,500 steps at batch 16; rates chosen on the simulator's
 /// validation seeds, 3e-5 keeps what the base learned, 1e-4 for the zero-initialized object
 /// branch).
-const FINETUNE_TRAIN: [(&str, f64); 4] = [
-    ("steps", 1500.0),
-    ("batch_size", 16.0),
-    ("lr", 3e-5),
-    ("branch_lr", 1e-4),
-];
+fn finetune_train() -> [(&'static str, toml::Value); 4] {
+    use toml::Value::{Float, Integer};
+    [
+        ("steps", Integer(1500)),
+        ("batch_size", Integer(16)),
+        ("lr", Float(3e-5)),
+        ("branch_lr", Float(1e-4)),
+    ]
+}
 /// Reported numbers: episode seeds from here (demonstrations use 0..).
 const TEST_SEED: &str = "1000";
 /// Choices: a disjoint range (each task's seeds span 10000, a task uses fewer than 1000).
@@ -340,7 +343,7 @@ pub fn run(args: &[String]) -> Result<()> {
     report(dir, &o, &progress)
 }
 
-/// `config` (the base's stage-II config) with [`FINETUNE_TRAIN`] in its `[train]`, at `out`.
+/// `config` (the base's stage-II config) with [`finetune_train`] in its `[train]`, at `out`.
 fn write_finetune_config(config: &Path, out: &Path) -> Result<()> {
     let text =
         std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
@@ -350,12 +353,7 @@ fn write_finetune_config(config: &Path, out: &Path) -> Result<()> {
         .get_mut("train")
         .and_then(|t| t.as_table_mut())
         .with_context(|| format!("{}: no [train] table", config.display()))?;
-    for (key, v) in FINETUNE_TRAIN {
-        let v = if v.fract() == 0.0 && v >= 1.0 {
-            toml::Value::Integer(v as i64)
-        } else {
-            toml::Value::Float(v)
-        };
+    for (key, v) in finetune_train() {
         train.insert(key.to_string(), v);
     }
     std::fs::write(out, toml::to_string(&value)?)?;
@@ -515,11 +513,6 @@ fn paired_section(eval_dir: &Path, episodes: usize) -> Result<Value> {
 }
 
 fn paired_of(a: &[Vec<(u64, bool)>], b: &[Vec<(u64, bool)>]) -> Result<Value> {
-    let cell = |x: &[bool], y: &[bool]| {
-        let p = oflow_core::eval::paired(x, y);
-        json!({"oflow_only": p.a_only, "no_foresight_only": p.b_only, "both": p.both,
-               "neither": p.neither, "p_value": p.p_value})
-    };
     let mut tasks = serde_json::Map::new();
     let (mut all_a, mut all_b) = (Vec::new(), Vec::new());
     for ((ra, rb), task) in a.iter().zip(b).zip(TASKS) {
@@ -534,30 +527,22 @@ fn paired_of(a: &[Vec<(u64, bool)>], b: &[Vec<(u64, bool)>]) -> Result<Value> {
         }
         let xa: Vec<bool> = ra.iter().map(|r| r.1).collect();
         let xb: Vec<bool> = rb.iter().map(|r| r.1).collect();
-        tasks.insert(task.to_string(), cell(&xa, &xb));
+        tasks.insert(task.to_string(), paired_json(&xa, &xb));
         all_a.extend(xa);
         all_b.extend(xb);
     }
-    Ok(json!({"a": "oflow", "b": "no-foresight", "pooled": cell(&all_a, &all_b), "tasks": tasks}))
+    Ok(json!({"other": "no-foresight", "pooled": paired_json(&all_a, &all_b), "tasks": tasks}))
 }
 
 fn paired_markdown(paired: &Value) -> String {
-    let row = |name: &str, v: &Value| {
-        format!(
-            "| {name} | {} | {} | {:.3} |\n",
-            v["oflow_only"],
-            v["no_foresight_only"],
-            v["p_value"].as_f64().unwrap_or(f64::NAN)
-        )
-    };
     let mut md = String::from(
         "Paired on the same episodes, `oflow` against `no-foresight` (episodes won by each side, exact McNemar p):\n\n\
-         | task | `oflow` only | `no-foresight` only | p |\n|---|---|---|---|\n",
+         | task | `oflow` / `no-foresight` | p |\n|---|---|---|\n",
     );
     for t in TASKS {
-        md += &row(t, &paired["tasks"][t]);
+        md += &format!("| {t} |{}\n", paired_cells(&paired["tasks"][t]));
     }
-    md += &row("**pooled**", &paired["pooled"]);
+    md += &format!("| **pooled** |{}\n", paired_cells(&paired["pooled"]));
     md
 }
 
@@ -586,11 +571,11 @@ mod tests {
         // Per task: 2 won by oflow, 0 by no-foresight; pooled over 5 tasks: 10 / 0,
         // p = 2 · 0.5^10.
         assert_eq!(p["tasks"]["reach-v3"]["oflow_only"], 2);
-        assert_eq!(p["tasks"]["reach-v3"]["no_foresight_only"], 0);
+        assert_eq!(p["tasks"]["reach-v3"]["other_only"], 0);
         assert_eq!(p["pooled"]["oflow_only"], 10);
         assert_eq!(p["pooled"]["both"], 5);
         assert_eq!(p["pooled"]["neither"], 5);
-        let pooled = p["pooled"]["p_value"].as_f64().unwrap();
+        let pooled = p["pooled"]["mcnemar_p"].as_f64().unwrap();
         assert!((pooled - 2.0 * 0.5f64.powi(10)).abs() < 1e-12, "{pooled}");
         let other = episodes(&[true, false, false, false], 2000);
         let err = paired_of(&a, &other).unwrap_err().to_string();

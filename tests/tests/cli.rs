@@ -407,6 +407,98 @@ fn encode_dataset_with_both_encoders_and_inspect_the_caches() {
     );
 }
 
+/// `sim collect --video` writes LeRobot v3.0 with AV1, and every reader of datasets takes it as
+/// it takes PNG frames: inspect --validate, dataset frame, encode-dataset.
+#[test]
+fn video_datasets_collect_inspect_and_encode_like_png_ones() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let (png, video) = (dir.path().join("png"), dir.path().join("video"));
+    for (out, extra) in [(&png, None), (&video, Some("--video"))] {
+        let mut args = vec!["sim", "collect", "--task", "push", "--episodes", "2"];
+        args.extend(["--out", out.to_str().unwrap(), "--json"]);
+        args.extend(extra);
+        ok_json(&args);
+    }
+    let report = ok_json(&[
+        "dataset",
+        "inspect",
+        video.to_str().unwrap(),
+        "--validate",
+        "--json",
+    ]);
+    assert_eq!(report["codebase_version"], "v3.0");
+    assert_eq!(
+        report["features"]["observation.images.top"]["dtype"],
+        "video"
+    );
+    assert_eq!(report["images_validated"], report["frames"]);
+    // The decoded frame is the rendering, up to the codec and 4:2:0 chroma.
+    let mut frames = Vec::new();
+    for data in [&png, &video] {
+        let out = dir.path().join(format!(
+            "{}.png",
+            data.file_name().unwrap().to_str().unwrap()
+        ));
+        let run = oflow(&[
+            "dataset",
+            "frame",
+            data.to_str().unwrap(),
+            "--episode",
+            "1",
+            "--frame",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        frames.push(oflow_data::decode_png(&std::fs::read(&out).unwrap()).unwrap());
+    }
+    let mse = frames[0]
+        .rgb
+        .iter()
+        .zip(&frames[1].rgb)
+        .map(|(a, b)| (*a as f64 - *b as f64).powi(2))
+        .sum::<f64>()
+        / frames[0].rgb.len() as f64;
+    let psnr = 10.0 * (255.0f64.powi(2) / mse.max(1e-9)).log10();
+    assert!(psnr > 30.0, "PSNR {psnr:.1} dB");
+    let err = err_line(&[
+        "dataset",
+        "frame",
+        video.to_str().unwrap(),
+        "--episode",
+        "1",
+        "--frame",
+        "999",
+        "--out",
+        dir.path().join("x.png").to_str().unwrap(),
+    ]);
+    assert!(err.contains("asked for frame 999"), "{err}");
+    let encoder = root.join("configs/encoders/pixel-patch.toml");
+    let cache = dir.path().join("cache");
+    let run = oflow(&[
+        "encode-dataset",
+        "--dataset",
+        video.to_str().unwrap(),
+        "--encoder",
+        encoder.to_str().unwrap(),
+        "--out",
+        cache.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let manifest = ok_json(&["cache", "inspect", cache.to_str().unwrap(), "--json"]);
+    assert_eq!(manifest["grid"], serde_json::json!([8, 8]));
+}
+
 /// Run a figure command twice (`--out` a.png, then b.png): both runs must succeed, print
 /// `expect` on stderr and write the same bytes. Returns the decoded figure.
 fn figure_twice(dir: &std::path::Path, args: &[&str], expect: &str) -> oflow_data::RgbImage {

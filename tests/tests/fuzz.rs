@@ -335,6 +335,37 @@ fn lerobot_metadata_and_parquet() {
 }
 
 #[test]
+fn mp4_demuxer_and_av1_decoder() {
+    let lerobot = fixtures().join("lerobot");
+    let seeds: Vec<Vec<u8>> = [
+        "video-oflow/videos/observation.images.top/chunk-000/file-000.mp4",
+        "video-v3.0/videos/observation.images.top/chunk-000/file-000.mp4",
+        "video-h264-v2.1/videos/chunk-000/observation.images.top/episode_000000.mp4",
+    ]
+    .iter()
+    .map(|f| std::fs::read(lerobot.join(f)).unwrap())
+    .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("fuzz.mp4");
+    // re_mp4 0.5.1 panics on some corrupt sample tables; VideoReader catches those at its
+    // boundary. Keep them out of the log (other panics still print).
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !info.location().is_some_and(|l| l.file().contains("re_mp4")) {
+            default_hook(info);
+        }
+    }));
+    fuzz("mp4", 20_000, &seeds, mutate_bytes, |input| {
+        std::fs::write(&path, input).unwrap();
+        if let Ok(mut reader) = oflow_data::video::VideoReader::open(&path) {
+            for frame in [0, 1, 3, 2] {
+                let _ = reader.frame_yuv(frame).map(|f| f.to_rgb());
+            }
+        }
+    });
+}
+
+#[test]
 fn server_requests() {
     use oflow_server::msgpack::{encode, f32_array, map, str_value};
     let request = encode(&map(vec![

@@ -1,6 +1,7 @@
 //! `cargo xtask fuzz [--minutes N]`: the long run of the fuzz harnesses in
 //! `tests/tests/fuzz.rs` (safetensors headers and policy metadata, LeRobot metadata and
-//! parquet, server requests, TOML configs), every harness for N minutes side by side. Each
+//! parquet, server requests, TOML configs, the MP4 demuxer and AV1 decoder), every harness for
+//! N minutes side by side. Each
 //! prints its case count; a failing case is saved under `target/tmp/fuzz-failures/` and names
 //! the regression folder to commit it to. `cargo xtask test` runs the short pass.
 
@@ -36,7 +37,7 @@ pub fn run(args: &[String]) -> Result<()> {
             "--",
             "--nocapture",
             "--test-threads",
-            "4",
+            "5",
         ]))
     })?;
     Ok(())

@@ -4,7 +4,9 @@
 //! --no-deps` with warnings denied, then every workspace test (unit, integration, doctests
 //! and the end-to-end package `oflow-tests`, which drives the `oflow` binary). Dependencies are
 //! optimized in test builds (see the workspace `Cargo.toml`), so the end-to-end tests run on an
-//! optimized build. `--wgpu` adds the feature-gated GPU-path test on a CPU wgpu adapter.
+//! optimized build. Where FFmpeg's development libraries are installed, the `ffmpeg` feature
+//! is linted and its tests run last. `--wgpu` adds the feature-gated GPU-path test on a CPU
+//! wgpu adapter.
 
 use anyhow::{Context, Result, bail};
 
@@ -121,6 +123,35 @@ pub fn openpi_check(args: &[String]) -> Result<()> {
     Ok(())
 }
 
+/// Whether FFmpeg's development libraries (what the `ffmpeg` feature links) are installed.
+fn ffmpeg_installed() -> bool {
+    Command::new("pkg-config")
+        .args(["--exists", "libavcodec", "libavformat"])
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// The `ffmpeg` feature (H.264 and HEVC through FFmpeg's libavcodec): clippy with it, then
+/// `oflow-data`'s decoding tests (parity with PyAV on H.264 and HEVC fixtures) and the `oflow`
+/// binary built with it on an H.264 dataset. `--workspace` keeps the workspace's feature
+/// resolution, so only the crates that depend on `oflow-data` build twice. Run last: the
+/// feature build replaces `target/debug/oflow` until the next default build.
+fn ffmpeg_feature() -> Result<()> {
+    let feature = ["--workspace", "--features", "oflow-cli/ffmpeg"];
+    run_cmd(
+        cargo()
+            .arg("clippy")
+            .args(feature)
+            .args(["--all-targets", "--", "-D", "warnings"]),
+    )?;
+    run_cmd(
+        cargo()
+            .arg("test")
+            .args(feature)
+            .args(["--test", "video_codecs", "--test", "ffmpeg"]),
+    )
+}
+
 pub fn run(args: &[String]) -> Result<()> {
     let mut wgpu = false;
     for a in args {
@@ -210,6 +241,14 @@ pub fn run(args: &[String]) -> Result<()> {
                 run_cmd(&mut cmd)
             })?,
         ));
+    }
+    if ffmpeg_installed() {
+        timings.push(("ffmpeg", phase("ffmpeg feature", ffmpeg_feature)?));
+    } else {
+        eprintln!(
+            "==> ffmpeg feature: skipped (FFmpeg's development libraries are not installed: \
+             apt-get install libavcodec-dev libavformat-dev libclang-dev pkg-config; .ci/run does)"
+        );
     }
     eprintln!("phase timings:");
     for (name, secs) in &timings {

@@ -1,4 +1,4 @@
-//! `oflow dataset ...`: inspect LeRobot datasets.
+//! `oflow dataset ...`: inspect LeRobot datasets, and write one decoded camera frame.
 
 use std::path::PathBuf;
 
@@ -23,15 +23,41 @@ pub enum DatasetCommand {
         #[arg(long)]
         validate: bool,
     },
+    /// Write one decoded camera frame as PNG (PNG-in-parquet or video cameras alike).
+    Frame {
+        /// Dataset root (the folder holding meta/ and data/).
+        dir: PathBuf,
+        /// Episode index (as in episode_index).
+        #[arg(long)]
+        episode: usize,
+        /// Frame within the episode (frame_index).
+        #[arg(long)]
+        frame: usize,
+        /// Camera feature key; needed when the dataset has several.
+        #[arg(long)]
+        camera: Option<String>,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 pub fn run(cmd: DatasetCommand) -> Result<()> {
-    let DatasetCommand::Inspect {
-        dir,
-        json,
-        contact_sheet,
-        validate,
-    } = cmd;
+    let (dir, json, contact_sheet, validate) = match cmd {
+        DatasetCommand::Inspect {
+            dir,
+            json,
+            contact_sheet,
+            validate,
+        } => (dir, json, contact_sheet, validate),
+        DatasetCommand::Frame {
+            dir,
+            episode,
+            frame,
+            camera,
+            out,
+        } => return write_frame(&dir, episode, frame, camera.as_deref(), &out),
+    };
     let dataset =
         LeRobotDataset::open(&dir).with_context(|| format!("opening dataset {}", dir.display()))?;
     let keys = dataset.vector_keys();
@@ -163,5 +189,53 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
     if let Some(p) = contact_sheet {
         eprintln!("  contact sheet: {}", p.display());
     }
+    Ok(())
+}
+
+/// `oflow dataset frame`: decode camera `camera` of `episode` at `frame` and write it as PNG.
+fn write_frame(
+    dir: &std::path::Path,
+    episode: usize,
+    frame: usize,
+    camera: Option<&str>,
+    out: &std::path::Path,
+) -> Result<()> {
+    let dataset =
+        LeRobotDataset::open(dir).with_context(|| format!("opening dataset {}", dir.display()))?;
+    let keys = dataset.image_keys();
+    let camera = match (camera, keys.as_slice()) {
+        (Some(key), _) if keys.iter().any(|k| k == key) => key.to_string(),
+        (Some(key), _) => anyhow::bail!(
+            "{}: no camera '{key}' (cameras: {})",
+            dir.display(),
+            keys.join(", ")
+        ),
+        (None, [only]) => only.clone(),
+        (None, []) => anyhow::bail!("{}: the dataset has no camera features", dir.display()),
+        (None, _) => anyhow::bail!(
+            "{}: several cameras ({}): choose one with --camera",
+            dir.display(),
+            keys.join(", ")
+        ),
+    };
+    let position = dataset
+        .episodes()
+        .iter()
+        .position(|m| m.index == episode)
+        .with_context(|| {
+            format!(
+                "{}: no episode {episode} (the dataset has {} episodes)",
+                dir.display(),
+                dataset.num_episodes()
+            )
+        })?;
+    let image = dataset.read_episode(position)?.image(&camera, frame)?;
+    crate::write_png(out, image.width, image.height, &image.rgb)?;
+    eprintln!(
+        "{}: episode {episode}, frame {frame}, {camera} ({}x{})",
+        out.display(),
+        image.width,
+        image.height
+    );
     Ok(())
 }

@@ -318,6 +318,7 @@ pub(crate) fn collect_or_reuse(dir: &Path, sim: &SimSource) -> Result<PathBuf> {
             inject_tasks.as_deref(),
             dir,
             false,
+            None,
         )?;
         eprintln!(
             "collected {} episodes ({} frames) into {}",

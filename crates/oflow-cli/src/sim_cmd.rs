@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
+use oflow_data::video_writer::Av1Options;
 use oflow_data::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
 use oflow_sim::{
     ACTION_NAMES, CAMERA_NAME, CONTROL_HZ, ENV_STATE_NAMES, Env, EnvConfig, Expert, Injection,
@@ -84,6 +85,13 @@ pub struct CollectArgs {
     /// collected task); the others are recorded clean.
     #[arg(long, value_name = "TASKS")]
     inject_tasks: Option<String>,
+    /// Write a LeRobot v3.0 dataset with the camera as AV1 video (MP4), the layout LeRobot
+    /// 0.4 writes, instead of v2.1 with PNG frames in parquet.
+    #[arg(long)]
+    video: bool,
+    /// AV1 quantizer of `--video` (0-255, lower is larger and closer to the rendering).
+    #[arg(long, default_value_t = Av1Options::default().quantizer, requires = "video")]
+    video_quantizer: u8,
     /// Print a JSON summary to stdout.
     #[arg(long)]
     json: bool,
@@ -194,8 +202,9 @@ pub struct Collected {
 }
 
 /// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
-/// LeRobot v2.1 dataset at `out`, with `injection`'s recovery noise in the executed actions of
-/// the tasks in `inject_tasks` (every task when `None`).
+/// LeRobot dataset at `out` (v2.1 with PNG frames, or v3.0 with AV1 video when `video` gives
+/// the encoder settings), with `injection`'s recovery noise in the executed actions of the
+/// tasks in `inject_tasks` (every task when `None`).
 #[allow(clippy::too_many_arguments)]
 pub fn collect_dataset(
     tasks: &[Task],
@@ -206,6 +215,7 @@ pub fn collect_dataset(
     inject_tasks: Option<&[Task]>,
     out: &Path,
     overwrite: bool,
+    video: Option<Av1Options>,
 ) -> Result<Collected> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
@@ -240,8 +250,11 @@ pub fn collect_dataset(
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
         environment_state_names: ENV_STATE_NAMES.iter().map(|s| s.to_string()).collect(),
     };
-    let mut writer = DatasetWriter::create(out, spec, overwrite)
-        .with_context(|| format!("creating dataset {}", out.display()))?;
+    let mut writer = match video {
+        Some(options) => DatasetWriter::create_video(out, spec, overwrite, options),
+        None => DatasetWriter::create(out, spec, overwrite),
+    }
+    .with_context(|| format!("creating dataset {}", out.display()))?;
     let bar = crate::progress((tasks.len() * episodes) as u64, "collect");
     let mut provenance = Vec::new();
     let mut frames_written = 0usize;
@@ -330,6 +343,10 @@ fn collect(args: CollectArgs) -> Result<()> {
         inject_tasks.as_deref(),
         &args.out,
         args.overwrite,
+        args.video.then_some(Av1Options {
+            quantizer: args.video_quantizer,
+            ..Av1Options::default()
+        }),
     )?;
     if args.json {
         println!(

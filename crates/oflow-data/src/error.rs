@@ -99,6 +99,15 @@ pub enum DataError {
         /// The decoder's message.
         message: String,
     },
+    /// A camera's video file is missing, unreadable, in a codec this build does not decode,
+    /// or disagrees with info.json or the parquet timestamps.
+    #[error("{at}: {message}")]
+    Video {
+        /// The video file, the episode and the camera.
+        at: Location,
+        /// What is wrong, with the frame and timestamp where one applies.
+        message: String,
+    },
     /// Metadata disagree with each other or with the data.
     #[error("{path}: {message}")]
     Inconsistent {

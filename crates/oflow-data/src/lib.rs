@@ -1,7 +1,11 @@
-//! LeRobot-format demonstration datasets: read v2.1 and v3.0, write v2.1, plus the training
-//! windows (stage I frame tubes, stage II action chunks) and normalization statistics.
+//! LeRobot-format demonstration datasets: read v2.1 and v3.0, write v2.1 (PNG frames) and
+//! v3.0 (AV1 video), plus the training windows (stage I frame tubes, stage II action chunks)
+//! and normalization statistics.
 //!
-//! Images are PNG bytes embedded in parquet (`struct<bytes: binary, path: string>`), vectors
+//! Cameras are PNG bytes embedded in parquet (`struct<bytes: binary, path: string>`) or MP4
+//! files (AV1, decoded in Rust by [`video`], bit-exact with FFmpeg's libdav1d; H.264 and HEVC
+//! through FFmpeg's libavcodec with the `ffmpeg` feature; a row's frame is the one nearest its
+//! timestamp, within LeRobot's `tolerance_s`), vectors
 //! are `fixed_size_list<float32>` (plain `list<float>` is accepted too), scalar columns are
 //! `timestamp` (float32) and `frame_index`, `episode_index`, `index`, `task_index` (int64), as
 //! the Python stack writes them. Columns are selected by root index, since LeRobot's column
@@ -59,6 +63,10 @@ mod image;
 mod info;
 mod reader;
 mod stats;
+pub mod video;
+#[cfg(feature = "ffmpeg")]
+mod video_ffmpeg;
+pub mod video_writer;
 mod windows;
 mod writer;
 
@@ -66,7 +74,9 @@ pub use error::DataError;
 pub use identity::DatasetIdentity;
 pub use image::{RgbImage, decode_png, encode_png};
 pub use info::{FeatureInfo, InfoJson};
-pub use reader::{Episode, EpisodeMeta, LeRobotDataset, VectorColumn, Version};
+pub use reader::{
+    Episode, EpisodeMeta, LeRobotDataset, VIDEO_TOLERANCE_S, VectorColumn, Version, VideoSpan,
+};
 pub use stats::{FeatureStats, StatsAccumulator};
 pub use windows::{
     ActionChunk, ChunkIndex, TubeIndex, action_chunk, chunk_samples, tube_samples, usable_episodes,

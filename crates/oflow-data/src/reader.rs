@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
@@ -14,6 +15,11 @@ use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection
 use crate::error::{DataError, Location};
 use crate::image::{RgbImage, decode_png};
 use crate::info::{FeatureInfo, InfoJson, format_template};
+use crate::video::VideoReader;
+
+/// LeRobot's default `tolerance_s`: a parquet timestamp must have a video frame closer than
+/// this (s).
+pub const VIDEO_TOLERANCE_S: f64 = 1e-4;
 
 /// The on-disk format version.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,6 +51,51 @@ pub struct EpisodeMeta {
     pub tasks: Vec<String>,
     /// Parquet file holding its frames, relative to the root.
     pub data_file: PathBuf,
+    /// Where each video camera's frames of the episode are, by feature key.
+    pub videos: BTreeMap<String, VideoSpan>,
+}
+
+/// Where one camera's frames of an episode sit in a video file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoSpan {
+    /// The MP4 file, relative to the root.
+    pub file: PathBuf,
+    /// Time (s) in the file of the episode's timestamp 0: 0 in v2.1 (a file per episode), the
+    /// episode's `videos/{key}/from_timestamp` in v3.0.
+    pub from_timestamp: f64,
+}
+
+/// The frames of one camera in an episode: PNG bytes from parquet, or frames of a video file
+/// decoded when asked for.
+#[derive(Clone)]
+enum CameraFrames {
+    Png(Vec<Vec<u8>>),
+    Video {
+        file: PathBuf,
+        /// The video frame of each row.
+        frames: Vec<usize>,
+        reader: Arc<Mutex<VideoReader>>,
+    },
+}
+
+impl std::fmt::Debug for CameraFrames {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CameraFrames::Png(frames) => write!(f, "Png({} frames)", frames.len()),
+            CameraFrames::Video { file, frames, .. } => {
+                write!(f, "Video({}, {} frames)", file.display(), frames.len())
+            }
+        }
+    }
+}
+
+impl CameraFrames {
+    fn len(&self) -> usize {
+        match self {
+            CameraFrames::Png(frames) => frames.len(),
+            CameraFrames::Video { frames, .. } => frames.len(),
+        }
+    }
 }
 
 /// A float vector feature of one episode: `len × dim`, row-major.
@@ -73,7 +124,8 @@ impl VectorColumn {
     }
 }
 
-/// One episode's frames, with images still PNG-encoded (decoded on demand).
+/// One episode's frames, with images still PNG- or video-encoded (decoded on demand: video
+/// frames asked for in order are decoded once each, forward from a keyframe).
 #[derive(Debug, Clone)]
 pub struct Episode {
     /// Episode index.
@@ -85,7 +137,7 @@ pub struct Episode {
     /// Per-frame timestamps (s).
     pub timestamps: Vec<f32>,
     vectors: BTreeMap<String, VectorColumn>,
-    images: BTreeMap<String, Vec<Vec<u8>>>,
+    images: BTreeMap<String, CameraFrames>,
     source: PathBuf,
 }
 
@@ -111,35 +163,72 @@ impl Episode {
         self.images.keys().map(String::as_str)
     }
 
-    /// The PNG bytes of camera `key` at `frame`.
-    pub fn image_png(&self, key: &str, frame: usize) -> Result<&[u8], DataError> {
-        let frames = self.images.get(key).ok_or_else(|| {
+    fn camera(&self, key: &str, frame: usize) -> Result<&CameraFrames, DataError> {
+        let camera = self.images.get(key).ok_or_else(|| {
             DataError::Invalid(format!(
                 "episode {} has no image feature '{key}'",
                 self.index
             ))
         })?;
-        frames.get(frame).map(Vec::as_slice).ok_or_else(|| {
-            DataError::Invalid(format!(
+        if frame >= camera.len() {
+            return Err(DataError::Invalid(format!(
                 "episode {} has {} frames, asked for frame {frame}",
                 self.index,
-                frames.len()
-            ))
-        })
+                camera.len()
+            )));
+        }
+        Ok(camera)
+    }
+
+    /// Whether camera `key` is a video stream (else PNG in parquet).
+    pub fn is_video(&self, key: &str) -> bool {
+        matches!(self.images.get(key), Some(CameraFrames::Video { .. }))
+    }
+
+    /// The PNG bytes of camera `key` at `frame` (an error for a video camera, which has none).
+    pub fn image_png(&self, key: &str, frame: usize) -> Result<&[u8], DataError> {
+        match self.camera(key, frame)? {
+            CameraFrames::Png(frames) => Ok(&frames[frame]),
+            CameraFrames::Video { file, .. } => Err(DataError::Invalid(format!(
+                "episode {}, camera '{key}' is a video stream ({}): it has no PNG bytes; \
+                 decode it with Episode::image",
+                self.index,
+                file.display()
+            ))),
+        }
     }
 
     /// Decode camera `key` at `frame` to RGB8.
     pub fn image(&self, key: &str, frame: usize) -> Result<RgbImage, DataError> {
-        let bytes = self.image_png(key, frame)?;
-        decode_png(bytes).map_err(|message| DataError::Image {
-            at: Location {
-                path: self.source.clone(),
-                episode: Some(self.index),
-                column: Some(key.to_string()),
-            },
-            frame,
-            message,
-        })
+        match self.camera(key, frame)? {
+            CameraFrames::Png(frames) => {
+                decode_png(&frames[frame]).map_err(|message| DataError::Image {
+                    at: Location {
+                        path: self.source.clone(),
+                        episode: Some(self.index),
+                        column: Some(key.to_string()),
+                    },
+                    frame,
+                    message,
+                })
+            }
+            CameraFrames::Video {
+                file,
+                frames,
+                reader,
+            } => {
+                let mut reader = reader.lock().unwrap_or_else(|p| p.into_inner());
+                let index = frames[frame];
+                let time = reader.timestamps()[index];
+                reader.frame_rgb(index).map_err(|e| DataError::Video {
+                    at: at(file, Some(self.index), Some(key)),
+                    message: format!(
+                        "frame {frame} (video frame {index} at {time:.4} s): {}",
+                        e.0
+                    ),
+                })
+            }
+        }
     }
 }
 
@@ -518,9 +607,25 @@ impl LeRobotDataset {
         let mut lines: Vec<EpisodeLine> = read_jsonl(&episodes_path, root)?;
         lines.sort_by_key(|e| e.episode_index);
         let chunk = info.chunks_size.max(1);
+        let video_keys = video_feature_keys(info);
         let episodes = lines
             .into_iter()
             .map(|e| {
+                let values = [
+                    ("episode_chunk", e.episode_index / chunk),
+                    ("episode_index", e.episode_index),
+                ];
+                let mut videos = BTreeMap::new();
+                for key in &video_keys {
+                    let file = video_file(root, info, key, &values)?;
+                    videos.insert(
+                        key.clone(),
+                        VideoSpan {
+                            file,
+                            from_timestamp: 0.0,
+                        },
+                    );
+                }
                 let rel = format_template(
                     &info.data_path,
                     &[
@@ -537,6 +642,7 @@ impl LeRobotDataset {
                     length: e.length,
                     tasks: e.tasks,
                     data_file: PathBuf::from(rel),
+                    videos,
                 })
             })
             .collect::<Result<Vec<_>, DataError>>()?;
@@ -596,14 +702,32 @@ impl LeRobotDataset {
         }
         let mut episodes = Vec::new();
         for file in files {
-            let names = [
+            let video_keys = video_feature_keys(info);
+            let video_columns: Vec<[String; 3]> = video_keys
+                .iter()
+                .map(|k| {
+                    ["chunk_index", "file_index", "from_timestamp"]
+                        .map(|c| format!("videos/{k}/{c}"))
+                })
+                .collect();
+            let mut names = vec![
                 "episode_index",
                 "tasks",
                 "length",
                 "data/chunk_index",
                 "data/file_index",
             ];
+            names.extend(video_columns.iter().flatten().map(String::as_str));
             let cols = read_columns(&file, None, &names, None)?;
+            let mut spans: Vec<(Vec<i64>, Vec<i64>, Vec<f64>)> = Vec::new();
+            for (v, [c, f, t]) in video_columns.iter().enumerate() {
+                let base = 5 + 3 * v;
+                spans.push((
+                    int_values(&cols[base].1, &at(&file, None, Some(c)))?,
+                    int_values(&cols[base + 1].1, &at(&file, None, Some(f)))?,
+                    f64_values(&cols[base + 2].1, &at(&file, None, Some(t)))?,
+                ));
+            }
             let index = int_values(&cols[0].1, &at(&file, None, Some("episode_index")))?;
             let length = int_values(&cols[2].1, &at(&file, None, Some("length")))?;
             let chunk = int_values(&cols[3].1, &at(&file, None, Some("data/chunk_index")))?;
@@ -639,11 +763,26 @@ impl LeRobotDataset {
                     path: root.join("meta/info.json"),
                     message,
                 })?;
+                let mut videos = BTreeMap::new();
+                for (key, (chunks, files, from)) in video_keys.iter().zip(&spans) {
+                    let values = [
+                        ("chunk_index", chunks[k] as usize),
+                        ("file_index", files[k] as usize),
+                    ];
+                    videos.insert(
+                        key.clone(),
+                        VideoSpan {
+                            file: video_file(root, info, key, &values)?,
+                            from_timestamp: from[k],
+                        },
+                    );
+                }
                 episodes.push(EpisodeMeta {
                     index: index[k] as usize,
                     length: length[k] as usize,
                     tasks: tasks.get(k).cloned().unwrap_or_default(),
                     data_file: PathBuf::from(rel),
+                    videos,
                 });
             }
         }
@@ -696,13 +835,18 @@ impl LeRobotDataset {
         &self.info.features
     }
 
-    /// Keys of the image features embedded in parquet.
+    /// Keys of the camera features: images embedded in parquet and video streams.
     pub fn image_keys(&self) -> Vec<String> {
         self.features()
             .iter()
-            .filter(|(_, f)| f.is_image())
+            .filter(|(_, f)| f.is_image() || f.is_video())
             .map(|(k, _)| k.clone())
             .collect()
+    }
+
+    /// Keys of the camera features stored as video files.
+    pub fn video_keys(&self) -> Vec<String> {
+        video_feature_keys(&self.info)
     }
 
     /// Keys of float vector features (state, action, ...), excluding `timestamp`.
@@ -755,10 +899,16 @@ impl LeRobotDataset {
             Version::V3_0 => Some(self.locate_rows(&path, meta)?),
         };
         let vector_keys = self.vector_keys();
-        let image_keys = if images {
-            self.image_keys()
+        let (image_keys, video_keys) = if images {
+            let parquet: Vec<String> = self
+                .features()
+                .iter()
+                .filter(|(_, f)| f.is_image())
+                .map(|(k, _)| k.clone())
+                .collect();
+            (parquet, self.video_keys())
         } else {
-            Vec::new()
+            (Vec::new(), Vec::new())
         };
         let mut columns: Vec<&str> =
             vec!["episode_index", "frame_index", "timestamp", "task_index"];
@@ -809,7 +959,10 @@ impl LeRobotDataset {
         let mut image_map = BTreeMap::new();
         for key in &image_keys {
             let frames = image_values(get(key), &at(&path, e, Some(key)), &self.root)?;
-            image_map.insert(key.clone(), frames);
+            image_map.insert(key.clone(), CameraFrames::Png(frames));
+        }
+        for key in &video_keys {
+            image_map.insert(key.clone(), self.open_video(meta, key, &timestamps)?);
         }
         Ok(Episode {
             index: meta.index,
@@ -819,6 +972,79 @@ impl LeRobotDataset {
             vectors,
             images: image_map,
             source: path,
+        })
+    }
+
+    /// Open camera `key`'s video for `meta`'s episode and find the frame of every row: the one
+    /// nearest `from_timestamp + timestamp`, refused beyond [`VIDEO_TOLERANCE_S`].
+    fn open_video(
+        &self,
+        meta: &EpisodeMeta,
+        key: &str,
+        timestamps: &[f32],
+    ) -> Result<CameraFrames, DataError> {
+        let span = meta
+            .videos
+            .get(key)
+            .ok_or_else(|| DataError::Inconsistent {
+                path: self.root.join("meta"),
+                message: format!(
+                    "episode {} has no video span for camera '{key}'",
+                    meta.index
+                ),
+            })?;
+        let file = self.root.join(&span.file);
+        let fail = |message: String| DataError::Video {
+            at: at(&file, Some(meta.index), Some(key)),
+            message,
+        };
+        if !file.exists() {
+            return Err(fail(
+                "the video file is missing (info.json's video_path names it)".into(),
+            ));
+        }
+        let reader = VideoReader::open(&file).map_err(|e| fail(e.0))?;
+        let shape = &self.info.features[key].shape;
+        if shape.len() == 3
+            && (shape[0], shape[1]) != (reader.height() as usize, reader.width() as usize)
+        {
+            return Err(fail(format!(
+                "the stream is {}x{} but info.json's shape {:?} says {}x{} (width x height)",
+                reader.width(),
+                reader.height(),
+                shape,
+                shape[1],
+                shape[0]
+            )));
+        }
+        let mut frames = Vec::with_capacity(timestamps.len());
+        for (row, &ts) in timestamps.iter().enumerate() {
+            let time = span.from_timestamp + ts as f64;
+            let (index, distance) = reader.nearest_frame(time);
+            // LeRobot accepts a frame strictly closer than its tolerance.
+            if distance.is_nan() || distance >= VIDEO_TOLERANCE_S {
+                let nearest = reader
+                    .timestamps()
+                    .get(index)
+                    .map(|t| {
+                        format!(
+                            "the nearest video frame ({index} of {}) is at {t:.6} s",
+                            reader.frame_count()
+                        )
+                    })
+                    .unwrap_or_else(|| "the stream has no frames".into());
+                return Err(fail(format!(
+                    "frame {row} (timestamp {ts:.6} s, {time:.6} s into the file): {nearest}, \
+                     {distance:.6} s away; LeRobot's tolerance is {VIDEO_TOLERANCE_S} s \
+                     (the video and the parquet timestamps disagree)"
+                )));
+            }
+            frames.push(index);
+        }
+        Ok(CameraFrames::Video {
+            file,
+            frames,
+            reader: Arc::new(Mutex::new(reader)),
         })
     }
 
@@ -870,6 +1096,63 @@ impl LeRobotDataset {
         }
         Ok(n)
     }
+}
+
+/// Keys of the features stored as video files.
+fn video_feature_keys(info: &InfoJson) -> Vec<String> {
+    info.features
+        .iter()
+        .filter(|(_, f)| f.is_video())
+        .map(|(k, _)| k.clone())
+        .collect()
+}
+
+/// The video file of camera `key` from info.json's `video_path` template.
+fn video_file(
+    root: &Path,
+    info: &InfoJson,
+    key: &str,
+    values: &[(&str, usize)],
+) -> Result<PathBuf, DataError> {
+    let info_path = root.join("meta/info.json");
+    let template = info
+        .video_path
+        .as_deref()
+        .ok_or_else(|| DataError::Inconsistent {
+            path: info_path.clone(),
+            message: format!(
+                "feature '{key}' has dtype \"video\" but video_path is null: expected a template such as \
+                 \"videos/{{video_key}}/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.mp4\""
+            ),
+        })?;
+    // The camera key is a string, the other placeholders numbers.
+    let template = template.replace("{video_key}", key);
+    format_template(&template, values)
+        .map(PathBuf::from)
+        .map_err(|message| DataError::Inconsistent {
+            path: info_path,
+            message: format!("video_path: {message}"),
+        })
+}
+
+/// f64 values of a float column (v3.0's `from_timestamp`; f32 would lose the tolerance in
+/// long files).
+fn f64_values(arrays: &[ArrayRef], loc: &Location) -> Result<Vec<f64>, DataError> {
+    let mut out = Vec::new();
+    for array in arrays {
+        if let Some(a) = array.as_primitive_opt::<Float64Type>() {
+            out.extend(a.values().iter());
+        } else if let Some(a) = array.as_primitive_opt::<Float32Type>() {
+            out.extend(a.values().iter().map(|&v| v as f64));
+        } else {
+            return Err(DataError::Column {
+                at: loc.clone(),
+                expected: "float64".into(),
+                found: type_name(array.data_type()),
+            });
+        }
+    }
+    Ok(out)
 }
 
 fn collect_parquet(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {

@@ -122,6 +122,7 @@ mod ffmpeg {
             assert_eq!(reader.samples_fed(), n as u64, "{}", path.display());
         }
         assert!(layouts.contains(&ChromaLayout::I444) && layouts.contains(&ChromaLayout::I420));
+        eprintln!("H.264 / HEVC: RGB differs from PyAV's rgb24 by up to {worst}");
         assert!(worst <= 3, "RGB differs from PyAV's rgb24 by up to {worst}");
     }
 

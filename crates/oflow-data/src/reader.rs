@@ -277,15 +277,18 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(
 
 #[derive(serde::Deserialize)]
 struct TaskLine {
+    #[serde(deserialize_with = "crate::info::whole::usize")]
     task_index: usize,
     task: String,
 }
 
 #[derive(serde::Deserialize)]
 struct EpisodeLine {
+    #[serde(deserialize_with = "crate::info::whole::usize")]
     episode_index: usize,
     #[serde(default)]
     tasks: Vec<String>,
+    #[serde(deserialize_with = "crate::info::whole::usize")]
     length: usize,
 }
 

@@ -81,7 +81,7 @@ pub use stats::{FeatureStats, StatsAccumulator};
 pub use windows::{
     ActionChunk, ChunkIndex, TubeIndex, action_chunk, chunk_samples, tube_samples, usable_episodes,
 };
-pub use writer::{CameraSpec, DatasetSpec, DatasetWriter, FrameRecord};
+pub use writer::{CameraSpec, DatasetSpec, DatasetWriter, FileSizes, FrameRecord};
 
 /// Feature key of the state vector.
 pub const STATE_KEY: &str = "observation.state";

@@ -36,10 +36,35 @@ const DATA_PATH: &str = "data/chunk-{episode_chunk:03d}/episode_{episode_index:0
 const V30_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 const V30_VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 const V30_EPISODES_PATH: &str = "meta/episodes/chunk-000/file-000.parquet";
-/// LeRobot's `DEFAULT_DATA_FILE_SIZE_IN_MB` and `DEFAULT_VIDEO_FILE_SIZE_IN_MB`: a file is
-/// closed and the next one started once it passes this size (MB).
-const DATA_FILES_SIZE_IN_MB: u64 = 100;
-const VIDEO_FILES_SIZE_IN_MB: u64 = 200;
+
+/// Where a v3.0 dataset closes a data or video file and starts the next one: once the file has
+/// passed this many MB (2^20 bytes), after a whole episode, as LeRobot's writer does. Recorded
+/// in `info.json` as `data_files_size_in_mb` / `video_files_size_in_mb`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FileSizes {
+    /// Parquet data files (LeRobot's `DEFAULT_DATA_FILE_SIZE_IN_MB`, 100).
+    pub data_files_size_in_mb: f64,
+    /// MP4 files, per camera (LeRobot's `DEFAULT_VIDEO_FILE_SIZE_IN_MB`, 200).
+    pub video_files_size_in_mb: f64,
+}
+
+impl Default for FileSizes {
+    fn default() -> Self {
+        Self {
+            data_files_size_in_mb: 100.0,
+            video_files_size_in_mb: 200.0,
+        }
+    }
+}
+
+/// A size for `info.json`: an integer when it is whole, as LeRobot writes them.
+fn size_json(mb: f64) -> Value {
+    if mb.fract() == 0.0 && mb < 9e15 {
+        json!(mb as u64)
+    } else {
+        json!(mb)
+    }
+}
 
 /// One camera.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -99,6 +124,7 @@ pub struct DatasetWriter {
 /// The state of a v3.0 video dataset being written.
 struct VideoLayout {
     options: Av1Options,
+    sizes: FileSizes,
     /// Current data file: (chunk, file, writer).
     data: Option<(usize, usize, ArrowWriter<File>)>,
     next_data_file: usize,
@@ -200,6 +226,7 @@ impl DatasetWriter {
         }
         writer.video = Some(Box::new(VideoLayout {
             options,
+            sizes: FileSizes::default(),
             data: None,
             next_data_file: 0,
             cameras: (0..n).map(|_| None).collect(),
@@ -211,6 +238,35 @@ impl DatasetWriter {
             stats,
         }));
         Ok(writer)
+    }
+
+    /// Start new data and video files at other sizes than LeRobot's defaults (before the
+    /// first episode; v3.0 video datasets only).
+    pub fn with_file_sizes(mut self, sizes: FileSizes) -> Result<Self, DataError> {
+        for (name, mb) in [
+            ("data_files_size_in_mb", sizes.data_files_size_in_mb),
+            ("video_files_size_in_mb", sizes.video_files_size_in_mb),
+        ] {
+            if !(mb.is_finite() && mb > 0.0) {
+                return Err(DataError::Invalid(format!(
+                    "{name} is {mb}: expected a positive number of MB"
+                )));
+            }
+        }
+        if self.episodes > 0 {
+            return Err(DataError::Invalid(
+                "file sizes are set before the first episode".into(),
+            ));
+        }
+        let Some(layout) = self.video.as_mut() else {
+            return Err(DataError::Invalid(
+                "file sizes apply to v3.0 video datasets (DatasetWriter::create_video); \
+                 v2.1 writes a file per episode"
+                    .into(),
+            ));
+        };
+        layout.sizes = sizes;
+        Ok(self)
     }
 
     /// The float vector features and their widths, in column order.
@@ -509,11 +565,12 @@ impl DatasetWriter {
         let staged = self.staged.path().to_path_buf();
         let fps = self.spec.fps;
         let layout = self.video.as_mut().expect("video layout");
-        let rolled = |bytes: u64, limit_mb: u64| bytes >= limit_mb * 1024 * 1024;
+        let rolled = |bytes: u64, limit_mb: f64| bytes as f64 >= limit_mb * 1024.0 * 1024.0;
+        let sizes = layout.sizes;
         if layout
             .data
             .as_ref()
-            .is_some_and(|(_, _, w)| rolled(w.bytes_written() as u64, DATA_FILES_SIZE_IN_MB))
+            .is_some_and(|(_, _, w)| rolled(w.bytes_written() as u64, sizes.data_files_size_in_mb))
             && let Some((_, _, w)) = layout.data.take()
         {
             w.close()
@@ -554,7 +611,7 @@ impl DatasetWriter {
             let key = format!("{IMAGE_PREFIX}{}", cam.name);
             if layout.cameras[c]
                 .as_ref()
-                .is_some_and(|(_, _, w)| rolled(w.bytes(), VIDEO_FILES_SIZE_IN_MB))
+                .is_some_and(|(_, _, w)| rolled(w.bytes(), sizes.video_files_size_in_mb))
                 && let Some((_, _, w)) = layout.cameras[c].take()
             {
                 w.finish()?;
@@ -655,6 +712,7 @@ impl DatasetWriter {
         features: serde_json::Map<String, Value>,
     ) -> Result<PathBuf, DataError> {
         let staged = self.staged.path().to_path_buf();
+        let sizes = layout.sizes;
         if let Some((_, _, writer)) = layout.data.take() {
             writer
                 .close()
@@ -759,8 +817,8 @@ impl DatasetWriter {
             "total_frames": self.frames,
             "total_tasks": self.tasks.len(),
             "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "data_files_size_in_mb": size_json(sizes.data_files_size_in_mb),
+            "video_files_size_in_mb": size_json(sizes.video_files_size_in_mb),
             "fps": s.fps,
             "splits": {"train": format!("0:{}", self.episodes)},
             "data_path": V30_DATA_PATH,
@@ -975,6 +1033,83 @@ mod tests {
         let pandas = kv.iter().find(|kv| kv.key == "pandas").unwrap();
         let pandas: Value = serde_json::from_str(pandas.value.as_deref().unwrap()).unwrap();
         assert_eq!(pandas["index_columns"], json!(["task"]));
+    }
+
+    /// Tiny sizes make every episode start new data and video files: the reader follows each
+    /// episode to its files, and `from_timestamp` restarts at 0 in each new MP4.
+    #[test]
+    fn v30_files_roll_over_at_their_sizes_and_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("v");
+        let sizes = FileSizes {
+            data_files_size_in_mb: 0.001,
+            video_files_size_in_mb: 0.0001,
+        };
+        let mut writer =
+            DatasetWriter::create_video(&out, spec(32, 24), false, Av1Options::default())
+                .unwrap()
+                .with_file_sizes(sizes)
+                .unwrap();
+        let lengths = [5, 3, 6, 4];
+        for (e, &n) in lengths.iter().enumerate() {
+            let frames: Vec<_> = (0..n).map(|f| frame(e, f)).collect();
+            writer.add_episode("push it", &frames).unwrap();
+        }
+        writer.finish().unwrap();
+        let count = |sub: &str| std::fs::read_dir(out.join(sub)).unwrap().count();
+        assert!(count("data/chunk-000") > 1, "one data file");
+        assert!(
+            count("videos/observation.images.top/chunk-000") > 1,
+            "one video file"
+        );
+        let info: Value =
+            serde_json::from_slice(&std::fs::read(out.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["data_files_size_in_mb"], json!(0.001));
+        let dataset = LeRobotDataset::open(&out).unwrap();
+        let mut files = std::collections::BTreeSet::new();
+        for (e, &n) in lengths.iter().enumerate() {
+            let meta = &dataset.episodes()[e];
+            let span = &meta.videos["observation.images.top"];
+            if files.insert(span.file.clone()) {
+                assert_eq!(span.from_timestamp, 0.0, "episode {e} opens {span:?}");
+            }
+            let episode = dataset.read_episode(e).unwrap();
+            assert_eq!(
+                episode.vector("observation.state").unwrap().row(n - 1),
+                &[e as f32, (n - 1) as f32]
+            );
+            for f in 0..n {
+                let got = episode.image("observation.images.top", f).unwrap();
+                let want = &frame(e, f).images[0];
+                let mse = got
+                    .rgb
+                    .iter()
+                    .zip(want)
+                    .map(|(a, b)| (*a as f64 - *b as f64).powi(2))
+                    .sum::<f64>()
+                    / want.len() as f64;
+                let psnr = 10.0 * (255.0f64.powi(2) / mse.max(1e-9)).log10();
+                assert!(psnr > 35.0, "episode {e} frame {f}: {psnr:.1} dB");
+            }
+        }
+        assert!(files.len() > 1);
+        assert_eq!(dataset.validate_images().unwrap(), 18);
+
+        let e = DatasetWriter::create_video(
+            &dir.path().join("w"),
+            spec(32, 24),
+            false,
+            Av1Options::default(),
+        )
+        .unwrap()
+        .with_file_sizes(FileSizes {
+            data_files_size_in_mb: 0.0,
+            ..sizes
+        })
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("data_files_size_in_mb is 0"), "{e}");
     }
 
     #[test]

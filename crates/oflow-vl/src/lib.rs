@@ -14,8 +14,13 @@
 //!   safetensors: `vl_tokens` `[N, T, V]` (f32) and `vl_mask` `[N, T]` (u8, 1 = real token),
 //!   one row per dataset frame.
 //!
-//! Both are frozen: nothing here has trainable parameters. What it does not do: run Eagle,
-//! tokenize like a real tokenizer, or cache tokens per dataset (callers do).
+//! - [`siglip`], the first part of Eagle 2.5 in-process: SigLIP's vision tower as in
+//!   transformers (`SiglipVisionModel`), loaded from a `SiglipVisionModel`, Eagle or GR00T
+//!   N1.5 checkpoint by its published key names, equal to transformers to 1e-5.
+//!
+//! Both are frozen: nothing here has trainable parameters. What it does not do yet: run
+//! Eagle's connector and language model, tokenize like a real tokenizer, or cache tokens per
+//! dataset (callers do).
 //!
 //! # Example
 //!
@@ -35,9 +40,11 @@
 //! ```
 
 mod precomputed;
+pub mod siglip;
 mod stand_in;
 
 pub use precomputed::Precomputed;
+pub use siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};
 pub use stand_in::{StandIn, StandInConfig, VlTokens, words};
 
 use std::path::PathBuf;
@@ -48,6 +55,9 @@ pub enum VlError {
     /// Inputs of the wrong shape.
     #[error("shape mismatch: {0}")]
     Shape(String),
+    /// A model configuration this crate cannot build (the field and why).
+    #[error("config: {0}")]
+    Config(String),
     /// A token file that is missing, unreadable or malformed.
     #[error("{path}: {message}")]
     File {

@@ -17,10 +17,12 @@
 //! - [`siglip`], the first part of Eagle 2.5 in-process: SigLIP's vision tower as in
 //!   transformers (`SiglipVisionModel`), loaded from a `SiglipVisionModel`, Eagle or GR00T
 //!   N1.5 checkpoint by its published key names, equal to transformers to 1e-5.
+//! - [`qwen3`], Eagle's language model: transformers' `Qwen3Model` (GQA, q/k RMSNorm,
+//!   rotary embeddings, SwiGLU), keeping GR00T's first layers, equal to transformers to 1e-5.
 //!
-//! Both are frozen: nothing here has trainable parameters. What it does not do yet: run
-//! Eagle's connector and language model, tokenize like a real tokenizer, or cache tokens per
-//! dataset (callers do).
+//! All are frozen: nothing here has trainable parameters. What it does not do yet: Eagle's
+//! connector, image-token splicing and prompt, tokenize like a real tokenizer, or cache
+//! tokens per dataset (callers do).
 //!
 //! # Example
 //!
@@ -40,10 +42,12 @@
 //! ```
 
 mod precomputed;
+pub mod qwen3;
 pub mod siglip;
 mod stand_in;
 
 pub use precomputed::Precomputed;
+pub use qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
 pub use siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};
 pub use stand_in::{StandIn, StandInConfig, VlTokens, words};
 

@@ -361,7 +361,7 @@ pub fn load_siglip_vision(
 }
 
 /// `text` as a regular expression matching itself.
-fn regex_escape(text: &str) -> String {
+pub(crate) fn regex_escape(text: &str) -> String {
     let mut out = String::with_capacity(text.len());
     for c in text.chars() {
         if "\\.+*?()|[]{}^$#&-~".contains(c) {

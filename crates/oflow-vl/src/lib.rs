@@ -19,10 +19,13 @@
 //!   N1.5 checkpoint by its published key names, equal to transformers to 1e-5.
 //! - [`qwen3`], Eagle's language model: transformers' `Qwen3Model` (GQA, q/k RMSNorm,
 //!   rotary embeddings, SwiGLU), keeping GR00T's first layers, equal to transformers to 1e-5.
+//! - [`eagle`], the two joined as GR00T N1.5's backbone computes `backbone_features`: the
+//!   connector, image tokens spliced in at `<IMG_CONTEXT>`, and GR00T's `eagle_linear`,
+//!   loaded from a GR00T checkpoint file by its key names.
 //!
-//! All are frozen: nothing here has trainable parameters. What it does not do yet: Eagle's
-//! connector, image-token splicing and prompt, tokenize like a real tokenizer, or cache
-//! tokens per dataset (callers do).
+//! All are frozen: nothing here has trainable parameters. What it does not do yet: build
+//! Eagle's prompt, tokenize like Qwen2's tokenizer, read sharded checkpoints, or cache tokens
+//! per dataset (callers do); policies do not use the Eagle backbone yet.
 //!
 //! # Example
 //!
@@ -41,11 +44,13 @@
 //! assert_eq!(out.mask.dims(), [2, 20]);
 //! ```
 
+pub mod eagle;
 mod precomputed;
 pub mod qwen3;
 pub mod siglip;
 mod stand_in;
 
+pub use eagle::{EagleBackbone, EagleConfig, load_eagle};
 pub use precomputed::Precomputed;
 pub use qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
 pub use siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};

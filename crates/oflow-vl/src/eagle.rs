@@ -1,0 +1,301 @@
+//! GR00T N1.5's backbone: Eagle 2.5 (a SigLIP tower, the `mlp1` connector and a Qwen3
+//! decoder cut to its first layers) with GR00T's `eagle_linear` projection, computing
+//! `backbone_features` as GR00T's `EagleBackbone` does:
+//!
+//! 1. every image → the tower's last hidden state (after `post_layernorm`);
+//! 2. `mlp1`: one Linear from the tower's width to the decoder's (N1.5 has no pixel shuffle
+//!    and one connector layer);
+//! 3. the token embedding at every `image_token_index` position (`<IMG_CONTEXT>`), taken over
+//!    the flattened batch × sequence in row-major order, is replaced by the next image row
+//!    (images in order, each image's tokens in raster order);
+//! 4. the decoder with the prompt's attention mask; its last hidden state after the final norm;
+//! 5. `eagle_linear` to the action head's width (`project_to_dim`), when the checkpoint has one.
+//!
+//! What it does not do: tokenize or build the prompt, resize or normalize images (Eagle's
+//! processor: 224 × 224, `(x − 127.5) / 127.5`), or read sharded checkpoints (one file).
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::store::{
+    FloatCastAdapter, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
+};
+use burn::tensor::{DType, Device, Int, Tensor, TensorData};
+
+use oflow_nn::store::load_problems;
+
+use crate::VlError;
+use crate::qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
+use crate::siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};
+
+/// What GR00T N1.5's backbone is made of: the Eagle 2.5 `config.json` and the entries of
+/// GR00T's `backbone_cfg` that change the computation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EagleConfig {
+    /// The image tower (`vision_config`, with `force_image_size` applied).
+    pub vision: SiglipVisionConfig,
+    /// The decoder (`text_config`, with `num_hidden_layers` = the layers GR00T keeps).
+    pub text: Qwen3Config,
+    /// The `<IMG_CONTEXT>` token id (151669 in N1.5).
+    pub image_token_index: i64,
+    /// `eagle_linear`'s output width, or `None` for none (GR00T's `project_to_dim`).
+    pub project_to_dim: Option<usize>,
+}
+
+impl EagleConfig {
+    /// From an Eagle 2.5 `config.json` value and GR00T's `backbone_cfg` `select_layer` (the
+    /// decoder layers kept) and `project_to_dim`. Anything N1.5 does not use (pixel shuffle,
+    /// a two-layer connector, an intermediate vision layer, another language model) is
+    /// refused by field.
+    pub fn from_hf_json(
+        eagle: &serde_json::Value,
+        kept_layers: usize,
+        project_to_dim: Option<usize>,
+    ) -> Result<Self, VlError> {
+        let bad = |field: &str, what: String| VlError::Config(format!("field '{field}': {what}"));
+        if eagle["use_pixel_shuffle"].as_bool() != Some(false) {
+            return Err(bad(
+                "use_pixel_shuffle",
+                format!(
+                    "{}: GR00T N1.5's Eagle has no pixel shuffle (false)",
+                    eagle["use_pixel_shuffle"]
+                ),
+            ));
+        }
+        if eagle["mlp_connector_layers"].as_u64() != Some(1) {
+            return Err(bad(
+                "mlp_connector_layers",
+                format!(
+                    "{}: only the one-Linear connector (1)",
+                    eagle["mlp_connector_layers"]
+                ),
+            ));
+        }
+        if eagle["select_layer"].as_i64() != Some(-1) {
+            return Err(bad(
+                "select_layer",
+                format!(
+                    "{}: only the tower's last layer (-1) is implemented",
+                    eagle["select_layer"]
+                ),
+            ));
+        }
+        let architecture = eagle["text_config"]["architectures"][0].as_str();
+        if architecture.is_some_and(|a| a != "Qwen3ForCausalLM") {
+            return Err(bad(
+                "text_config.architectures",
+                format!("{architecture:?}: only Qwen3ForCausalLM"),
+            ));
+        }
+        let image_token_index = eagle["image_token_index"].as_i64().ok_or_else(|| {
+            bad(
+                "image_token_index",
+                format!("expected an integer, found {}", eagle["image_token_index"]),
+            )
+        })?;
+        let mut vision = SiglipVisionConfig::from_hf_json(&eagle["vision_config"])?;
+        if let Some(size) = eagle["force_image_size"].as_u64() {
+            vision.image_size = size as usize;
+        }
+        let mut text = Qwen3Config::from_hf_json(&eagle["text_config"])?;
+        if kept_layers == 0 || kept_layers > text.num_hidden_layers {
+            return Err(bad(
+                "select_layer (backbone_cfg)",
+                format!(
+                    "{kept_layers}: expected 1 to the decoder's {} layers",
+                    text.num_hidden_layers
+                ),
+            ));
+        }
+        text.num_hidden_layers = kept_layers;
+        Ok(Self {
+            vision,
+            text,
+            image_token_index,
+            project_to_dim,
+        })
+    }
+}
+
+/// The connector, `mlp1.0` in the checkpoint.
+#[derive(Module, Debug)]
+pub struct Connector {
+    /// One Linear, vision width → decoder width.
+    pub mlp1: Vec<Linear>,
+}
+
+/// GR00T's projection, `eagle_linear` in the checkpoint.
+#[derive(Module, Debug)]
+pub struct Projection {
+    /// Decoder width → `project_to_dim`.
+    pub eagle_linear: Linear,
+}
+
+/// The loaded backbone.
+#[derive(Debug)]
+pub struct EagleBackbone {
+    /// SigLIP tower.
+    pub vision_model: SiglipVisionTransformer,
+    /// `mlp1`.
+    pub connector: Connector,
+    /// Qwen3 decoder, cut to the kept layers.
+    pub language_model: Qwen3Model,
+    /// `eagle_linear`, if any.
+    pub projection: Option<Projection>,
+    image_token_index: i64,
+}
+
+impl EagleBackbone {
+    /// `backbone_features` of a tokenized prompt and its images.
+    ///
+    /// # Shapes
+    /// - `pixel_values`: `[N, 3, S, S]`, normalized, every image of the batch in prompt order
+    /// - `input_ids`, `attention_mask`: `[B, T]`, with `(S/P)²` image tokens per image
+    /// - returns `[B, T, project_to_dim]` (or the decoder width without a projection)
+    pub fn features(
+        &self,
+        pixel_values: Tensor<4>,
+        input_ids: Tensor<2, Int>,
+        attention_mask: Tensor<2, Int>,
+    ) -> Result<Tensor<3>, VlError> {
+        let [b, t] = input_ids.dims();
+        let images = pixel_values.dims()[0];
+        let vit = self.vision_model.forward(pixel_values)?;
+        let [_, per_image, _] = vit.dims();
+        let vit = self.connector.mlp1[0].forward(vit);
+        let d = vit.dims()[2];
+        let ids: Vec<i64> = input_ids
+            .clone()
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .map_err(|e| VlError::Shape(format!("input_ids: {e:?}")))?;
+        let slots = ids.iter().filter(|&&i| i == self.image_token_index).count();
+        if slots != images * per_image {
+            return Err(VlError::Shape(format!(
+                "the prompt has {slots} image tokens (id {}) but {images} images of \
+                 {per_image} tokens make {}",
+                self.image_token_index,
+                images * per_image
+            )));
+        }
+        // Row k of [text embeddings; image rows] for every flattened position.
+        let mut next_image_row = b * t;
+        let index: Vec<i64> = ids
+            .iter()
+            .enumerate()
+            .map(|(position, &id)| {
+                if id == self.image_token_index {
+                    next_image_row += 1;
+                    (next_image_row - 1) as i64
+                } else {
+                    position as i64
+                }
+            })
+            .collect();
+        let device = vit.device();
+        let text = self.language_model.embed(input_ids).reshape([b * t, d]);
+        let rows = Tensor::cat(vec![text, vit.reshape([images * per_image, d])], 0);
+        let index = Tensor::<1, Int>::from_data(TensorData::new(index, [b * t]), &device);
+        let embeddings = rows.select(0, index).reshape([b, t, d]);
+        let hidden = self
+            .language_model
+            .forward_embeddings(embeddings, attention_mask)?;
+        Ok(match &self.projection {
+            Some(p) => p.eagle_linear.forward(hidden),
+            None => hidden,
+        })
+    }
+}
+
+/// Load the backbone from one safetensors file of a GR00T N1.5 checkpoint, whose backbone
+/// keys start with `prefix` (`backbone.`): `eagle_model.vision_model.vision_model.*`,
+/// `eagle_model.mlp1.0.*`, `eagle_model.language_model.model.*` and `eagle_linear.*`. The
+/// action head, the LM head and the decoder layers GR00T drops are ignored; bf16 is cast to
+/// f32. Every missing or misshapen backbone tensor is named.
+pub fn load_eagle(
+    config: &EagleConfig,
+    weights: &Path,
+    prefix: &str,
+    device: &Device,
+) -> Result<EagleBackbone, VlError> {
+    let vision_model = load_siglip_vision(
+        &config.vision,
+        weights,
+        &format!("{prefix}eagle_model.vision_model.vision_model."),
+        device,
+    )?;
+    let language_model = load_qwen3(
+        &config.text,
+        weights,
+        &format!("{prefix}eagle_model.language_model.model."),
+        device,
+    )?;
+    let mut connector = Connector {
+        mlp1: vec![
+            LinearConfig::new(config.vision.hidden_size, config.text.hidden_size).init(device),
+        ],
+    };
+    load_part(
+        &mut connector,
+        weights,
+        &format!("{prefix}eagle_model."),
+        "mlp1.",
+        "the connector",
+    )?;
+    let projection = match config.project_to_dim {
+        Some(width) => {
+            let mut projection = Projection {
+                eagle_linear: LinearConfig::new(config.text.hidden_size, width).init(device),
+            };
+            load_part(
+                &mut projection,
+                weights,
+                prefix,
+                "eagle_linear.",
+                "the projection",
+            )?;
+            Some(projection)
+        }
+        None => None,
+    };
+    Ok(EagleBackbone {
+        vision_model,
+        connector,
+        language_model,
+        projection,
+        image_token_index: config.image_token_index,
+    })
+}
+
+/// Load `module`, whose tensors are the file's keys `prefix` + `own` + …, ignoring the rest.
+fn load_part<M: ModuleSnapshot>(
+    module: &mut M,
+    weights: &Path,
+    prefix: &str,
+    own: &str,
+    what: &str,
+) -> Result<(), VlError> {
+    let file_error = |message: String| VlError::File {
+        path: weights.to_path_buf(),
+        message,
+    };
+    let mut store = SafetensorsStore::from_file(weights)
+        .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
+        .with_key_remapping(format!("^{}", crate::siglip::regex_escape(prefix)), "")
+        .validate(false)
+        .allow_partial(true);
+    let result = module
+        .load_from(&mut store)
+        .map_err(|e| file_error(e.to_string()))?;
+    let problems = load_problems(&result, what, |_| false, |p| !p.starts_with(own));
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(file_error(format!(
+            "under prefix '{prefix}': {}",
+            problems.join("; ")
+        )))
+    }
+}

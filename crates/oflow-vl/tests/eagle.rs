@@ -1,0 +1,119 @@
+//! GR00T N1.5's backbone features against the computation of LeRobot's Eagle 2.5 code,
+//! built from transformers' SigLIP and Qwen3 by `tests/fixtures/eagle/make_fixtures.py`:
+//! three images in a batch of two prompts (two images in one, a left-padded row), from f32
+//! and bf16 weights in GR00T's key layout.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use oflow_vl::{EagleConfig, load_eagle};
+use safetensors::SafeTensors;
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/eagle/tiny")
+}
+
+fn read(file: &Path, name: &str) -> (Vec<u8>, Vec<usize>) {
+    let bytes = std::fs::read(file).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let view = st.tensor(name).unwrap();
+    (view.data().to_vec(), view.shape().to_vec())
+}
+
+fn floats<const D: usize>(file: &Path, name: &str, device: &Device) -> Tensor<D> {
+    let (data, shape) = read(file, name);
+    let values: Vec<f32> = data
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+fn ints(file: &Path, name: &str, device: &Device) -> Tensor<2, Int> {
+    let (data, shape) = read(file, name);
+    let values: Vec<i64> = data
+        .chunks_exact(8)
+        .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+fn config() -> EagleConfig {
+    let read_json = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join(name)).unwrap()).unwrap()
+    };
+    let backbone = read_json("backbone_cfg.json");
+    EagleConfig::from_hf_json(
+        &read_json("config.json"),
+        backbone["select_layer"].as_u64().unwrap() as usize,
+        backbone["project_to_dim"].as_u64().map(|d| d as usize),
+    )
+    .unwrap()
+}
+
+#[test]
+fn backbone_features_equal_the_reference_on_real_tokens() {
+    let device = Device::flex();
+    let config = config();
+    let io = fixtures().join("io.safetensors");
+    let pixels = floats::<4>(&io, "pixel_values", &device);
+    let ids = ints(&io, "input_ids", &device);
+    let mask = ints(&io, "attention_mask", &device);
+    let keep = mask.clone().float().unsqueeze_dim::<3>(2);
+    for (weights, expected) in [
+        ("model.safetensors", "backbone_features"),
+        ("model-bf16.safetensors", "backbone_features_bf16_weights"),
+    ] {
+        let backbone =
+            load_eagle(&config, &fixtures().join(weights), "backbone.", &device).unwrap();
+        let got = backbone
+            .features(pixels.clone(), ids.clone(), mask.clone())
+            .unwrap();
+        let want = floats::<3>(&io, expected, &device);
+        assert_eq!(got.dims(), want.dims());
+        let diff: f32 = ((got - want) * keep.clone()).abs().max().into_scalar();
+        eprintln!("eagle {weights}: max |oflow - reference| on real tokens = {diff:.2e}");
+        assert!(diff <= 1e-4, "{weights}: {diff}");
+    }
+}
+
+#[test]
+fn a_prompt_whose_image_tokens_do_not_match_the_images_is_refused() {
+    let device = Device::flex();
+    let config = config();
+    let io = fixtures().join("io.safetensors");
+    let backbone = load_eagle(
+        &config,
+        &fixtures().join("model.safetensors"),
+        "backbone.",
+        &device,
+    )
+    .unwrap();
+    let pixels = floats::<4>(&io, "pixel_values", &device);
+    let two = pixels.slice([0..2, 0..3, 0..28, 0..28]);
+    let e = backbone
+        .features(
+            two,
+            ints(&io, "input_ids", &device),
+            ints(&io, "attention_mask", &device),
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("12 image tokens (id 95)") && e.contains("2 images of 4 tokens make 8"),
+        "{e}"
+    );
+    let mut fewer = config.clone();
+    fewer.text.num_hidden_layers = 1;
+    load_eagle(
+        &fewer,
+        &fixtures().join("model.safetensors"),
+        "backbone.",
+        &device,
+    )
+    .unwrap();
+    let e = load_eagle(&config, &fixtures().join("model.safetensors"), "", &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("missing"), "{e}");
+}

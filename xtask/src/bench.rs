@@ -28,6 +28,7 @@ pub fn run(args: &[String]) -> Result<()> {
         "policy" => &[("oflow-policy", "policy")],
         "server" => &[("oflow-server", "server")],
         "soak" => &[("oflow-server", "soak")],
+        "vl" => &[("oflow-vl", "vl")],
         "all" => &[
             ("oflow-sim", "sim"),
             ("oflow-data", "data"),
@@ -39,7 +40,7 @@ pub fn run(args: &[String]) -> Result<()> {
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak, vs-torch or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak, vl, vs-torch or all"
             )
         }
     };

@@ -118,6 +118,39 @@ impl EagleConfig {
     }
 }
 
+impl EagleConfig {
+    /// GR00T N1.5's sizes: SigLIP-so400m at 224 px, Qwen3-1.7B cut to 12 layers, image token
+    /// 151669, `eagle_linear` to 1536 (for benchmarks and tests with random weights).
+    pub fn groot_n1_5() -> Self {
+        Self {
+            vision: SiglipVisionConfig::default(),
+            text: Qwen3Config {
+                num_hidden_layers: 12,
+                ..Qwen3Config::default()
+            },
+            image_token_index: 151_669,
+            project_to_dim: Some(1536),
+        }
+    }
+
+    /// A backbone with untrained parameters (load weights with [`load_eagle`]).
+    pub fn init(&self, device: &Device) -> EagleBackbone {
+        EagleBackbone {
+            vision_model: self.vision.init(device),
+            connector: Connector {
+                mlp1: vec![
+                    LinearConfig::new(self.vision.hidden_size, self.text.hidden_size).init(device),
+                ],
+            },
+            language_model: self.text.init(device),
+            projection: self.project_to_dim.map(|width| Projection {
+                eagle_linear: LinearConfig::new(self.text.hidden_size, width).init(device),
+            }),
+            image_token_index: self.image_token_index,
+        }
+    }
+}
+
 /// The connector, `mlp1.0` in the checkpoint.
 #[derive(Module, Debug)]
 pub struct Connector {

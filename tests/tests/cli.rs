@@ -1145,3 +1145,85 @@ fn injection_applies_only_to_the_tasks_named() {
     );
     assert!(!dir.path().join("refused").exists());
 }
+
+/// `oflow vl features` on a sharded GR00T N1.5-layout checkpoint (the tiny one of
+/// `tests/fixtures/eagle/`) gives the reference backbone features; bad inputs are named.
+#[test]
+fn vl_features_of_a_groot_checkpoint_match_the_reference() {
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/eagle/tiny");
+    let io = fixtures.join("io.safetensors");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("features.safetensors");
+    let groot = fixtures.join("groot");
+    let args = |inputs: &std::path::Path| -> Vec<String> {
+        [
+            "vl",
+            "features",
+            "--checkpoint",
+            groot.to_str().unwrap(),
+            "--eagle",
+            fixtures.to_str().unwrap(),
+            "--inputs",
+            inputs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let run = |a: &[String]| oflow(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let done = run(&args(&io));
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let read = |path: &std::path::Path, name: &str| -> (Vec<usize>, Vec<u8>) {
+        let bytes = std::fs::read(path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let v = st.tensor(name).unwrap();
+        (v.shape().to_vec(), v.data().to_vec())
+    };
+    let f32s = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let (shape, got) = read(&out, "backbone_features");
+    let (want_shape, want) = read(&io, "backbone_features_bf16_weights");
+    assert_eq!(shape, want_shape);
+    let (_, mask) = read(&out, "backbone_attention_mask");
+    assert_eq!(mask, read(&io, "attention_mask").1);
+    let d = shape[2];
+    let mask: Vec<i64> = mask
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let worst = f32s(&got)
+        .iter()
+        .zip(f32s(&want))
+        .enumerate()
+        .filter(|(i, _)| mask[i / d] == 1)
+        .map(|(_, (a, b))| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-4, "{worst}");
+
+    // Inputs without input_ids: the file and the tensor are named, and no output is written.
+    let partial = dir.path().join("partial.safetensors");
+    let bytes = std::fs::read(&io).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let views: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .filter(|(name, _)| name != "input_ids")
+        .collect();
+    safetensors::serialize_to_file(views, None, &partial).unwrap();
+    std::fs::remove_file(&out).unwrap();
+    let a = args(&partial);
+    let e = err_line(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(
+        e.contains("partial.safetensors") && e.contains("no tensor 'input_ids'"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}

@@ -18,6 +18,7 @@ mod probe_cmd;
 mod serve_cmd;
 mod sim_cmd;
 mod train_encoder_cmd;
+mod vl_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -73,6 +74,9 @@ enum Command {
     Serve(serve_cmd::ServeArgs),
     /// Object-aware factorization: hierarchical K-means over patch features.
     Factorize(factorize_cmd::FactorizeCmd),
+    /// GR00T N1.5's vision-language backbone (Eagle 2.5) in-process.
+    #[command(subcommand)]
+    Vl(vl_cmd::VlCommand),
     /// Compute backends.
     #[command(subcommand)]
     Device(DeviceCommand),
@@ -104,6 +108,7 @@ fn main() {
         Command::Eval(args) => policy_cmd::eval(args),
         Command::OpenLoop(args) => open_loop_cmd::run(args),
         Command::Serve(args) => serve_cmd::run(args),
+        Command::Vl(cmd) => vl_cmd::run(cmd),
     };
     if let Err(err) = result {
         // One line: the cause chain joined by ": ".

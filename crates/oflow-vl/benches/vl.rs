@@ -1,5 +1,5 @@
 //! GR00T N1.5's backbone at its real sizes (SigLIP-so400m at 224 px, Qwen3-1.7B cut to 12
-//! layers, `eagle_linear` to 1536) with random weights on the CPU backend (`flex`): the time
+//! layers, features 2048 wide) with random weights on the CPU backend (`flex`): the time
 //! of one camera frame's features (the tower on one image, then the decoder on a prompt of
 //! 256 image tokens and 40 text tokens), each part apart, and the process's peak memory.
 //! Run with `cargo xtask bench vl` (release build). `--reps N` sets the timed runs (default 3,

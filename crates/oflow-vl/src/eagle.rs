@@ -12,22 +12,18 @@
 //! 5. `eagle_linear` to the action head's width (`project_to_dim`), when the checkpoint has one.
 //!
 //! What it does not do: tokenize or build the prompt, resize or normalize images (Eagle's
-//! processor: 224 × 224, `(x − 127.5) / 127.5`), or read sharded checkpoints (one file).
+//! processor: 224 × 224, `(x − 127.5) / 127.5`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::store::{
-    FloatCastAdapter, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
-};
-use burn::tensor::{DType, Device, Int, Tensor, TensorData};
-
-use oflow_nn::store::load_problems;
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::VlError;
 use crate::qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
 use crate::siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};
+use crate::weights::{checkpoint_files, load_from_files};
 
 /// What GR00T N1.5's backbone is made of: the Eagle 2.5 `config.json` and the entries of
 /// GR00T's `backbone_cfg` that change the computation.
@@ -120,7 +116,8 @@ impl EagleConfig {
 
 impl EagleConfig {
     /// GR00T N1.5's sizes: SigLIP-so400m at 224 px, Qwen3-1.7B cut to 12 layers, image token
-    /// 151669, `eagle_linear` to 1536 (for benchmarks and tests with random weights).
+    /// 151669, no `eagle_linear` (its action head cross-attends to 2048-wide features), for
+    /// benchmarks and tests with random weights.
     pub fn groot_n1_5() -> Self {
         Self {
             vision: SiglipVisionConfig::default(),
@@ -129,7 +126,7 @@ impl EagleConfig {
                 ..Qwen3Config::default()
             },
             image_token_index: 151_669,
-            project_to_dim: Some(1536),
+            project_to_dim: None,
         }
     }
 
@@ -242,14 +239,15 @@ impl EagleBackbone {
     }
 }
 
-/// Load the backbone from one safetensors file of a GR00T N1.5 checkpoint, whose backbone
-/// keys start with `prefix` (`backbone.`): `eagle_model.vision_model.vision_model.*`,
-/// `eagle_model.mlp1.0.*`, `eagle_model.language_model.model.*` and `eagle_linear.*`. The
-/// action head, the LM head and the decoder layers GR00T drops are ignored; bf16 is cast to
-/// f32. Every missing or misshapen backbone tensor is named.
+/// Load the backbone from the weight files of a GR00T N1.5 checkpoint (one safetensors file
+/// or all its shards), whose backbone keys start with `prefix` (`backbone.`):
+/// `eagle_model.vision_model.vision_model.*`, `eagle_model.mlp1.0.*`,
+/// `eagle_model.language_model.model.*` and `eagle_linear.*`. The action head, the LM head and
+/// the decoder layers GR00T drops are ignored; bf16 is cast to f32. Every missing or
+/// misshapen backbone tensor is named.
 pub fn load_eagle(
     config: &EagleConfig,
-    weights: &Path,
+    weights: &[PathBuf],
     prefix: &str,
     device: &Device,
 ) -> Result<EagleBackbone, VlError> {
@@ -265,70 +263,75 @@ pub fn load_eagle(
         &format!("{prefix}eagle_model.language_model.model."),
         device,
     )?;
-    let mut connector = Connector {
-        mlp1: vec![
-            LinearConfig::new(config.vision.hidden_size, config.text.hidden_size).init(device),
-        ],
-    };
-    load_part(
-        &mut connector,
+    let mut backbone = config.init(device);
+    backbone.vision_model = vision_model;
+    backbone.language_model = language_model;
+    load_from_files(
+        &mut backbone.connector,
         weights,
         &format!("{prefix}eagle_model."),
-        "mlp1.",
         "the connector",
+        |p| p.starts_with("mlp1."),
     )?;
-    let projection = match config.project_to_dim {
-        Some(width) => {
-            let mut projection = Projection {
-                eagle_linear: LinearConfig::new(config.text.hidden_size, width).init(device),
-            };
-            load_part(
-                &mut projection,
-                weights,
-                prefix,
-                "eagle_linear.",
-                "the projection",
-            )?;
-            Some(projection)
-        }
-        None => None,
-    };
-    Ok(EagleBackbone {
-        vision_model,
-        connector,
-        language_model,
-        projection,
-        image_token_index: config.image_token_index,
-    })
+    if let Some(projection) = backbone.projection.as_mut() {
+        load_from_files(projection, weights, prefix, "the projection", |p| {
+            p.starts_with("eagle_linear.")
+        })?;
+    }
+    Ok(backbone)
 }
 
-/// Load `module`, whose tensors are the file's keys `prefix` + `own` + …, ignoring the rest.
-fn load_part<M: ModuleSnapshot>(
-    module: &mut M,
-    weights: &Path,
-    prefix: &str,
-    own: &str,
-    what: &str,
-) -> Result<(), VlError> {
-    let file_error = |message: String| VlError::File {
-        path: weights.to_path_buf(),
-        message,
+/// A GR00T N1.5 checkpoint folder's backbone: `GROOT_DIR/config.json`'s `backbone_cfg`
+/// (`select_layer`, `project_to_dim`), the Eagle 2.5 `config.json` in `eagle_dir` (the
+/// processor folder LeRobot caches), and the weights of `GROOT_DIR` (sharded with
+/// `model.safetensors.index.json`, or one `model.safetensors`) under `backbone.`.
+pub fn load_groot_backbone(
+    groot_dir: &Path,
+    eagle_dir: &Path,
+    device: &Device,
+) -> Result<(EagleConfig, EagleBackbone), VlError> {
+    let read = |path: PathBuf| -> Result<serde_json::Value, VlError> {
+        let text = std::fs::read_to_string(&path).map_err(|e| VlError::File {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        serde_json::from_str(&text).map_err(|e| VlError::File {
+            path,
+            message: format!("not JSON: {e}"),
+        })
     };
-    let mut store = SafetensorsStore::from_file(weights)
-        .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
-        .with_key_remapping(format!("^{}", crate::siglip::regex_escape(prefix)), "")
-        .validate(false)
-        .allow_partial(true);
-    let result = module
-        .load_from(&mut store)
-        .map_err(|e| file_error(e.to_string()))?;
-    let problems = load_problems(&result, what, |_| false, |p| !p.starts_with(own));
-    if problems.is_empty() {
-        Ok(())
-    } else {
-        Err(file_error(format!(
-            "under prefix '{prefix}': {}",
-            problems.join("; ")
-        )))
-    }
+    let groot_config = groot_dir.join("config.json");
+    let groot = read(groot_config.clone())?;
+    let field_error = |field: &str, what: String| VlError::File {
+        path: groot_config.clone(),
+        message: format!("field 'backbone_cfg.{field}': {what}"),
+    };
+    let backbone_cfg = &groot["backbone_cfg"];
+    let kept = backbone_cfg["select_layer"].as_u64().ok_or_else(|| {
+        field_error(
+            "select_layer",
+            format!(
+                "expected the number of decoder layers kept, found {}",
+                backbone_cfg["select_layer"]
+            ),
+        )
+    })? as usize;
+    let project_to_dim = match &backbone_cfg["project_to_dim"] {
+        serde_json::Value::Null => None,
+        x => Some(x.as_u64().ok_or_else(|| {
+            field_error(
+                "project_to_dim",
+                format!("expected an integer or null, found {x}"),
+            )
+        })? as usize),
+    };
+    let eagle_config = eagle_dir.join("config.json");
+    let config = EagleConfig::from_hf_json(&read(eagle_config.clone())?, kept, project_to_dim)
+        .map_err(|e| VlError::File {
+            path: eagle_config,
+            message: e.to_string(),
+        })?;
+    let files = checkpoint_files(groot_dir)?;
+    let backbone = load_eagle(&config, &files, "backbone.", device)?;
+    Ok((config, backbone))
 }

@@ -24,7 +24,7 @@
 //!   loaded from a GR00T checkpoint file by its key names.
 //!
 //! All are frozen: nothing here has trainable parameters. What it does not do yet: build
-//! Eagle's prompt, tokenize like Qwen2's tokenizer, read sharded checkpoints, or cache tokens
+//! Eagle's prompt, tokenize like Qwen2's tokenizer, or cache tokens
 //! per dataset (callers do); policies do not use the Eagle backbone yet.
 //!
 //! # Example
@@ -49,8 +49,9 @@ mod precomputed;
 pub mod qwen3;
 pub mod siglip;
 mod stand_in;
+pub mod weights;
 
-pub use eagle::{EagleBackbone, EagleConfig, load_eagle};
+pub use eagle::{EagleBackbone, EagleConfig, load_eagle, load_groot_backbone};
 pub use precomputed::Precomputed;
 pub use qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
 pub use siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};

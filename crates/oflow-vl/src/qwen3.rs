@@ -16,20 +16,16 @@
 //! without `position_ids` (GR00T's call): with left padding the real tokens of a padded row
 //! do not start at position 0.
 
-use std::path::Path;
+use std::path::PathBuf;
 
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
-use burn::store::{
-    FloatCastAdapter, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
-};
 use burn::tensor::activation::{silu, softmax};
-use burn::tensor::{Bool, DType, Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use oflow_nn::store::load_problems;
-
 use crate::VlError;
+use crate::weights::load_from_files;
 
 /// Architecture hyperparameters from a transformers `Qwen3Config` (a `config.json` of model
 /// type `qwen3`, or the `text_config` of an Eagle 2.5 config). Defaults are Qwen3-1.7B's.
@@ -429,37 +425,19 @@ impl Qwen3Model {
     }
 }
 
-/// Build the model for `config` and load it from `weights` (one safetensors file), whose keys
-/// start with `prefix` (`model.` for a `Qwen3ForCausalLM`,
+/// Build the model for `config` and load it from `weights` (one safetensors file, or every
+/// shard of a checkpoint), whose keys start with `prefix` (`model.` for a `Qwen3ForCausalLM`,
 /// `backbone.eagle_model.language_model.model.` for GR00T N1.5). Layers past
 /// `config.num_hidden_layers`, the LM head and tensors of other models are ignored; a
 /// missing, misshapen or unknown tensor of the kept model is an error naming it. bf16 and f16
 /// tensors are converted to f32.
 pub fn load_qwen3(
     config: &Qwen3Config,
-    weights: &Path,
+    weights: &[PathBuf],
     prefix: &str,
     device: &Device,
 ) -> Result<Qwen3Model, VlError> {
-    let file_error = |message: String| VlError::File {
-        path: weights.to_path_buf(),
-        message,
-    };
-    if !weights.is_file() {
-        return Err(file_error(
-            "no such file (expected the checkpoint's safetensors)".into(),
-        ));
-    }
     let mut model = config.init(device);
-    let mut store = SafetensorsStore::from_file(weights)
-        // Published checkpoints are bf16; computing is f32.
-        .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
-        .with_key_remapping(format!("^{}", crate::siglip::regex_escape(prefix)), "")
-        .validate(false)
-        .allow_partial(true);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| file_error(e.to_string()))?;
     let kept = config.num_hidden_layers;
     let in_model = |p: &str| {
         if let Some(rest) = p.strip_prefix("layers.") {
@@ -469,13 +447,7 @@ pub fn load_qwen3(
         }
         p.starts_with("embed_tokens.") || p.starts_with("norm.")
     };
-    let problems = load_problems(&result, "the Qwen3 model", |_| false, |p| !in_model(p));
-    if !problems.is_empty() {
-        return Err(file_error(format!(
-            "under prefix '{prefix}': {}",
-            problems.join("; ")
-        )));
-    }
+    load_from_files(&mut model, weights, prefix, "the Qwen3 model", in_model)?;
     Ok(model)
 }
 

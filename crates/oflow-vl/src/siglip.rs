@@ -15,22 +15,18 @@
 //! interpolate position embeddings for other sizes (Eagle never asks for it), or run the
 //! connector and the language model.
 
-use std::path::Path;
+use std::path::PathBuf;
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::store::{
-    FloatCastAdapter, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
-};
 use burn::tensor::activation::softmax;
-use burn::tensor::{DType, Device, Int, Tensor};
+use burn::tensor::{Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
-use oflow_nn::activation::gelu_tanh;
-use oflow_nn::store::load_problems;
-
 use crate::VlError;
+use crate::weights::load_from_files;
+use oflow_nn::activation::gelu_tanh;
 
 /// Architecture hyperparameters: transformers' `SiglipVisionConfig` (a `config.json` of
 /// model type `siglip_vision_model`, or the `vision_config` of an Eagle 2.5 config).
@@ -310,66 +306,32 @@ impl SiglipVisionTransformer {
     }
 }
 
-/// Build the tower for `config` and load it from `weights` (one safetensors file), whose keys
-/// for the tower start with `prefix` (`vision_model.` for a `SiglipVisionModel`,
+/// Build the tower for `config` and load it from `weights` (one safetensors file, or every
+/// shard of a checkpoint: [`crate::weights::checkpoint_files`]), whose keys for the tower
+/// start with `prefix` (`vision_model.` for a `SiglipVisionModel`,
 /// `backbone.eagle_model.vision_model.vision_model.` for GR00T N1.5). Tensors outside the
-/// tower (the pooling head, the language model) are ignored; a missing, misshapen or
-/// unknown tower tensor is an error naming it. bf16 and f16 tensors are converted to f32.
+/// tower (the pooling head, the language model) are ignored; a missing, misshapen or unknown
+/// tower tensor is an error naming it. bf16 and f16 tensors are converted to f32.
 pub fn load_siglip_vision(
     config: &SiglipVisionConfig,
-    weights: &Path,
+    weights: &[PathBuf],
     prefix: &str,
     device: &Device,
 ) -> Result<SiglipVisionTransformer, VlError> {
-    let file_error = |message: String| VlError::File {
-        path: weights.to_path_buf(),
-        message,
-    };
-    if !weights.is_file() {
-        return Err(file_error(
-            "no such file (expected the checkpoint's safetensors)".into(),
-        ));
-    }
     let mut model = config.init(device);
-    let mut store = SafetensorsStore::from_file(weights)
-        // Published checkpoints are bf16; computing is f32.
-        .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
-        .with_key_remapping(format!("^{}", regex_escape(prefix)), "")
-        .validate(false)
-        .allow_partial(true);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| file_error(e.to_string()))?;
     let in_tower = |p: &str| {
         ["embeddings.", "encoder.", "post_layernorm."]
             .iter()
             .any(|s| p.starts_with(s))
     };
-    let problems = load_problems(
-        &result,
+    load_from_files(
+        &mut model,
+        weights,
+        prefix,
         "the SigLIP vision tower",
-        |_| false,
-        |p| !in_tower(p),
-    );
-    if !problems.is_empty() {
-        return Err(file_error(format!(
-            "under prefix '{prefix}': {}",
-            problems.join("; ")
-        )));
-    }
+        in_tower,
+    )?;
     Ok(model)
-}
-
-/// `text` as a regular expression matching itself.
-pub(crate) fn regex_escape(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    for c in text.chars() {
-        if "\\.+*?()|[]{}^$#&-~".contains(c) {
-            out.push('\\');
-        }
-        out.push(c);
-    }
-    out
 }
 
 #[cfg(test)]

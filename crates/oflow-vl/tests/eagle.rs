@@ -65,7 +65,7 @@ fn backbone_features_equal_the_reference_on_real_tokens() {
         ("model-bf16.safetensors", "backbone_features_bf16_weights"),
     ] {
         let backbone =
-            load_eagle(&config, &fixtures().join(weights), "backbone.", &device).unwrap();
+            load_eagle(&config, &[fixtures().join(weights)], "backbone.", &device).unwrap();
         let got = backbone
             .features(pixels.clone(), ids.clone(), mask.clone())
             .unwrap();
@@ -84,7 +84,7 @@ fn a_prompt_whose_image_tokens_do_not_match_the_images_is_refused() {
     let io = fixtures().join("io.safetensors");
     let backbone = load_eagle(
         &config,
-        &fixtures().join("model.safetensors"),
+        &[fixtures().join("model.safetensors")],
         "backbone.",
         &device,
     )
@@ -107,13 +107,67 @@ fn a_prompt_whose_image_tokens_do_not_match_the_images_is_refused() {
     fewer.text.num_hidden_layers = 1;
     load_eagle(
         &fewer,
-        &fixtures().join("model.safetensors"),
+        &[fixtures().join("model.safetensors")],
         "backbone.",
         &device,
     )
     .unwrap();
-    let e = load_eagle(&config, &fixtures().join("model.safetensors"), "", &device)
+    let e = load_eagle(
+        &config,
+        &[fixtures().join("model.safetensors")],
+        "",
+        &device,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("missing"), "{e}");
+}
+
+#[test]
+fn a_sharded_groot_folder_loads_and_its_faults_are_named() {
+    let device = Device::flex();
+    let io = fixtures().join("io.safetensors");
+    let groot = fixtures().join("groot");
+    let (config, backbone) = oflow_vl::load_groot_backbone(&groot, &fixtures(), &device).unwrap();
+    assert_eq!(
+        (config.text.num_hidden_layers, config.project_to_dim),
+        (2, Some(20))
+    );
+    let mask = ints(&io, "attention_mask", &device);
+    let got = backbone
+        .features(
+            floats::<4>(&io, "pixel_values", &device),
+            ints(&io, "input_ids", &device),
+            mask.clone(),
+        )
+        .unwrap();
+    let want = floats::<3>(&io, "backbone_features_bf16_weights", &device);
+    let keep = mask.float().unsqueeze_dim::<3>(2);
+    let diff: f32 = ((got - want) * keep).abs().max().into_scalar();
+    assert!(diff <= 1e-4, "{diff}");
+
+    // A shard the index lists but the folder lacks; a config without backbone_cfg.
+    let tmp = tempfile::tempdir().unwrap();
+    let copy = tmp.path().join("groot");
+    std::fs::create_dir_all(&copy).unwrap();
+    for entry in std::fs::read_dir(&groot).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, copy.join(path.file_name().unwrap())).unwrap();
+    }
+    std::fs::remove_file(copy.join("model-00002-of-00002.safetensors")).unwrap();
+    let e = oflow_vl::load_groot_backbone(&copy, &fixtures(), &device)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("missing"), "{e}");
+    assert!(
+        e.contains("model-00002-of-00002.safetensors") && e.contains("lists it as a shard"),
+        "{e}"
+    );
+    std::fs::write(copy.join("config.json"), r#"{"backbone_cfg": {}}"#).unwrap();
+    let e = oflow_vl::load_groot_backbone(&copy, &fixtures(), &device)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("backbone_cfg.select_layer") && e.contains("config.json"),
+        "{e}"
+    );
 }

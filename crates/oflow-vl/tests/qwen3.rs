@@ -59,7 +59,7 @@ fn last_hidden_state_equals_transformers_on_full_and_left_padded_rows() {
         ("model.safetensors", "last_hidden_state"),
         ("model-bf16.safetensors", "last_hidden_state_bf16_weights"),
     ] {
-        let model = load_qwen3(&config, &fixtures().join(weights), "model.", &device).unwrap();
+        let model = load_qwen3(&config, &[fixtures().join(weights)], "model.", &device).unwrap();
         let got = model.forward(ids.clone(), mask.clone()).unwrap();
         let want = floats(&io, expected, &device);
         assert_eq!(got.dims(), want.dims());
@@ -72,7 +72,7 @@ fn last_hidden_state_equals_transformers_on_full_and_left_padded_rows() {
 #[test]
 fn fewer_layers_load_from_the_file_and_bad_tensors_are_named() {
     let device = Device::flex();
-    let weights = fixtures().join("model.safetensors");
+    let weights = [fixtures().join("model.safetensors")];
     // GR00T keeps a model's first layers: the file's later ones are ignored.
     let mut first = config();
     first.num_hidden_layers = 1;

@@ -70,8 +70,8 @@ fn last_hidden_state_equals_transformers_at_two_image_sizes() {
             ("model.safetensors", "last_hidden_state"),
             ("model-bf16.safetensors", "last_hidden_state_bf16_weights"),
         ] {
-            let tower =
-                load_siglip_vision(&config, &dir.join(weights), "vision_model.", &device).unwrap();
+            let tower = load_siglip_vision(&config, &[dir.join(weights)], "vision_model.", &device)
+                .unwrap();
             let got = tower.forward(pixels.clone()).unwrap();
             let want = tensor::<3>(&io, expected, &device);
             assert_eq!(got.dims(), want.dims());
@@ -98,12 +98,18 @@ fn groot_and_eagle_key_prefixes_load_and_bad_tensors_are_named() {
     ] {
         let file = tmp.path().join("prefixed.safetensors");
         with_prefix(&dir.join("model.safetensors"), prefix, &file);
-        let tower = load_siglip_vision(&config, &file, prefix, &device).unwrap();
+        let tower =
+            load_siglip_vision(&config, std::slice::from_ref(&file), prefix, &device).unwrap();
         assert!(max_abs_diff(tower.forward(pixels.clone()).unwrap(), want.clone()) <= 1e-4);
         // The wrong prefix finds no tower tensors.
-        let e = load_siglip_vision(&config, &file, "vision_model.", &device)
-            .unwrap_err()
-            .to_string();
+        let e = load_siglip_vision(
+            &config,
+            std::slice::from_ref(&file),
+            "vision_model.",
+            &device,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(
             e.contains("prefixed.safetensors") && e.contains("is missing"),
             "{e}"
@@ -114,7 +120,7 @@ fn groot_and_eagle_key_prefixes_load_and_bad_tensors_are_named() {
     wider.intermediate_size = 64;
     let e = load_siglip_vision(
         &wider,
-        &dir.join("model.safetensors"),
+        &[dir.join("model.safetensors")],
         "vision_model.",
         &device,
     )
@@ -124,7 +130,7 @@ fn groot_and_eagle_key_prefixes_load_and_bad_tensors_are_named() {
         e.contains("encoder.layers.0.mlp.fc1.weight") && e.contains("shape"),
         "{e}"
     );
-    let e = load_siglip_vision(&config, &tmp.path().join("none.safetensors"), "", &device)
+    let e = load_siglip_vision(&config, &[tmp.path().join("none.safetensors")], "", &device)
         .unwrap_err()
         .to_string();
     assert!(

@@ -1227,3 +1227,110 @@ fn vl_features_of_a_groot_checkpoint_match_the_reference() {
     );
     assert!(!out.exists());
 }
+
+#[test]
+fn vl_features_from_images_and_a_prompt_match_lerobots_pipeline() {
+    let set =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/eagle-processor/tiny-28");
+    let eagle = set.join("eagle");
+    let expected = set.join("expected.safetensors");
+    let read = |path: &std::path::Path, name: &str| -> (Vec<usize>, Vec<u8>) {
+        let bytes = std::fs::read(path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let v = st.tensor(name).unwrap();
+        (v.shape().to_vec(), v.data().to_vec())
+    };
+    let i64s = |b: &[u8]| -> Vec<i64> {
+        b.chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let f32s = |b: &[u8]| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+
+    // `vl tokenize --json`: LeRobot's ids for sample 0 (two images).
+    let done = oflow(&[
+        "vl",
+        "tokenize",
+        "--eagle",
+        eagle.to_str().unwrap(),
+        "--prompt",
+        "pick up the red block",
+        "--images",
+        "2",
+        "--json",
+    ]);
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let printed: serde_json::Value = serde_json::from_slice(&done.stdout).unwrap();
+    let ids: Vec<i64> = printed["input_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_i64().unwrap())
+        .collect();
+    assert_eq!(ids, i64s(&read(&expected, "single_input_ids").1));
+    assert!(
+        printed["prompt"]
+            .as_str()
+            .unwrap()
+            .contains("<image 2><img><IMG_CONTEXT>")
+    );
+
+    // `vl features --image … --prompt …` equals LeRobot's features for that sample.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("features.safetensors");
+    let camera = |i: usize| set.join(format!("images/camera{i}.png"));
+    let (c0, c1) = (camera(0), camera(1));
+    let done = oflow(&[
+        "vl",
+        "features",
+        "--checkpoint",
+        set.join("groot").to_str().unwrap(),
+        "--eagle",
+        eagle.to_str().unwrap(),
+        "--image",
+        c0.to_str().unwrap(),
+        c1.to_str().unwrap(),
+        "--prompt",
+        "pick up the red block",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let (shape, got) = read(&out, "backbone_features");
+    let (want_shape, want) = read(&expected, "single_backbone_features");
+    assert_eq!(shape, want_shape);
+    let worst = f32s(&got)
+        .iter()
+        .zip(f32s(&want))
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-4, "{worst}");
+
+    // A prompt without its images is refused by clap, naming the missing argument.
+    let refused = oflow(&[
+        "vl",
+        "features",
+        "--checkpoint",
+        set.join("groot").to_str().unwrap(),
+        "--eagle",
+        eagle.to_str().unwrap(),
+        "--prompt",
+        "pick",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && e.contains("--image"), "{e}");
+}

@@ -22,10 +22,13 @@
 //! - [`eagle`], the two joined as GR00T N1.5's backbone computes `backbone_features`: the
 //!   connector, image tokens spliced in at `<IMG_CONTEXT>`, and GR00T's `eagle_linear`,
 //!   loaded from a GR00T checkpoint file by its key names.
+//! - [`tokenizer`], Qwen2's byte-level BPE as Eagle tokenizes, equal to transformers'
+//!   `Qwen2Tokenizer`.
+//! - [`processor`], Eagle's processor as LeRobot's GR00T pipeline runs it: the chat prompt
+//!   with its image placeholders, left-padded token ids and normalized pixel values.
 //!
-//! All are frozen: nothing here has trainable parameters. What it does not do yet: build
-//! Eagle's prompt, tokenize like Qwen2's tokenizer, or cache tokens
-//! per dataset (callers do); policies do not use the Eagle backbone yet.
+//! All are frozen: nothing here has trainable parameters. What it does not do yet: cache
+//! tokens per dataset (callers do); policies do not use the Eagle backbone yet.
 //!
 //! # Example
 //!
@@ -46,16 +49,20 @@
 
 pub mod eagle;
 mod precomputed;
+pub mod processor;
 pub mod qwen3;
 pub mod siglip;
 mod stand_in;
+pub mod tokenizer;
 pub mod weights;
 
 pub use eagle::{EagleBackbone, EagleConfig, load_eagle, load_groot_backbone};
 pub use precomputed::Precomputed;
+pub use processor::{EagleInputs, EagleProcessor};
 pub use qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
 pub use siglip::{SiglipVisionConfig, SiglipVisionTransformer, load_siglip_vision};
 pub use stand_in::{StandIn, StandInConfig, VlTokens, words};
+pub use tokenizer::Qwen2Tokenizer;
 
 use std::path::PathBuf;
 

@@ -725,3 +725,404 @@ fn trainers_killed_at_any_point_resume_to_the_uninterrupted_bytes() {
     same_tree(&foresight_run, &first.join("foresight"));
     same_tree(&policy_run, &first.join("policy"));
 }
+
+/// Copy the files of folder `from` into a new folder `to`.
+fn copy_folder(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+    }
+}
+
+/// The tensors of a safetensors file, as (name, dtype, shape, bytes).
+fn tensors_of(path: &Path) -> Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    file.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            (
+                name,
+                view.dtype(),
+                view.shape().to_vec(),
+                view.data().to_vec(),
+            )
+        })
+        .collect()
+}
+
+fn write_tensors(path: &Path, tensors: &[(String, safetensors::Dtype, Vec<usize>, Vec<u8>)]) {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
+}
+
+/// A policy whose ψ is GR00T N1.5's backbone (the tiny sharded bf16 fixture in the published
+/// layout) trains with the features computed once per frame, records the backbone's files by
+/// SHA-256, evaluates closed loop and serves; a changed shard is refused by name, and
+/// `--backbone-checkpoint` points a policy at a moved folder. `--init` takes a GR00T checkpoint
+/// folder's action head (the published-names fixture, sharded here).
+#[test]
+fn a_policy_on_groots_backbone_trains_evaluates_and_serves() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let fs = dir.join("foresight");
+    ok(&[
+        "train-foresight",
+        "--config",
+        &config("tiny.toml"),
+        "--run-dir",
+        s(&fs),
+    ]);
+    let foresight = fs.join("foresight.safetensors");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/eagle-processor/tiny-28");
+    let (groot, eagle) = (dir.join("groot"), dir.join("eagle"));
+    copy_folder(&fixture.join("groot"), &groot);
+    copy_folder(&fixture.join("eagle"), &eagle);
+
+    let mut policy_config: toml::Table =
+        toml::from_str(&std::fs::read_to_string(config("tiny-policy.toml")).unwrap()).unwrap();
+    let policy_table = policy_config["policy"].as_table_mut().unwrap();
+    policy_table.insert(
+        "backbone".into(),
+        toml::Value::Table(toml::Table::from_iter([
+            ("checkpoint".to_string(), toml::Value::from(s(&groot))),
+            ("eagle".to_string(), toml::Value::from(s(&eagle))),
+        ])),
+    );
+    // The fixture's eagle_linear projects to 20 (backbone_cfg.project_to_dim); the head's
+    // VL self-attention splits that width into its heads.
+    let head_table = policy_table["head"].as_table_mut().unwrap();
+    head_table.insert("backbone_embedding_dim".into(), toml::Value::from(20));
+    head_table.insert("vl_heads".into(), toml::Value::from(2));
+    head_table.insert("vl_head_dim".into(), toml::Value::from(10));
+    let groot_config = dir.join("groot-policy.toml");
+    std::fs::write(&groot_config, toml::to_string(&policy_config).unwrap()).unwrap();
+    let run = dir.join("on-groot");
+    let train = |run: &Path| {
+        let out = ok(&[
+            "train-policy",
+            "--config",
+            s(&groot_config),
+            "--foresight",
+            s(&foresight),
+            "--run-dir",
+            s(run),
+        ]);
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let log = train(&run);
+    let policy = run.join("policy.safetensors");
+
+    // The features are computed once and kept beside the latent cache; a second run reads
+    // them and trains the same policy to the byte. A damaged table is refused by name.
+    let table = log
+        .lines()
+        .find_map(|l| {
+            l.split_once(") written to ")
+                .map(|(_, p)| std::path::PathBuf::from(p.trim()))
+        })
+        .unwrap_or_else(|| panic!("no feature table written: {log}"));
+    let name = table.file_name().unwrap().to_string_lossy().to_string();
+    assert!(name.starts_with("backbone-") && table.is_file(), "{log}");
+    let again = dir.join("on-groot-again");
+    let log = train(&again);
+    assert!(
+        log.contains(&format!(") read from {}", table.display())),
+        "{log}"
+    );
+    assert_eq!(
+        std::fs::read(again.join("policy.safetensors")).unwrap(),
+        std::fs::read(&policy).unwrap(),
+        "features read back train the same policy"
+    );
+    let intact = std::fs::read(&table).unwrap();
+    std::fs::write(&table, &intact[..intact.len() / 2]).unwrap();
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        s(&groot_config),
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&dir.join("on-a-damaged-table")),
+    ]);
+    assert!(
+        e.contains(&name) && e.contains("delete it to recompute"),
+        "{e}"
+    );
+    std::fs::write(&table, &intact).unwrap();
+    let bytes = std::fs::read(&policy).unwrap();
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let recorded: Value =
+        serde_json::from_str(&header.metadata().clone().unwrap()["oflow.config"]).unwrap();
+    let files = &recorded["policy"]["backbone"]["files"];
+    for key in [
+        "checkpoint/config.json",
+        "checkpoint/model.safetensors.index.json",
+        "checkpoint/model-00001-of-00002.safetensors",
+        "checkpoint/model-00002-of-00002.safetensors",
+        "eagle/config.json",
+        "eagle/vocab.json",
+    ] {
+        assert_eq!(
+            files[key].as_str().map(str::len),
+            Some(64),
+            "{key}: {files}"
+        );
+    }
+
+    let report = eval(&policy, "reach", "1", &[]);
+    assert_eq!(report["episodes"], 1, "{report}");
+    assert!(
+        report["latency"]["per_call_ms"]["vl"].as_f64().unwrap() > 0.0,
+        "{report}"
+    );
+
+    // Served: the policy's backbone runs behind the server's backend, and `oflow serve` starts
+    // on it and answers its health check.
+    let loaded = oflow_policy::Policy::load(
+        &policy,
+        &oflow_policy::LoadOptions::default(),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    let mut backend = oflow_server::PolicyBackend::new(loaded);
+    let spec = oflow_server::Backend::spec(&backend);
+    assert!(
+        spec.info
+            .iter()
+            .any(|(k, v)| k == "backbone" && v.contains("groot")),
+        "{:?}",
+        spec.info
+    );
+    let observation = oflow_server::Observation {
+        width: 112,
+        height: 112,
+        rgb: vec![90; 112 * 112 * 3],
+        state: vec![0.0; spec.state_dim],
+        prompt: "reach the red marker".into(),
+    };
+    let chunks = oflow_server::Backend::infer(&mut backend, &[observation], 0).unwrap();
+    assert_eq!(chunks[0].len(), spec.action_horizon * spec.action_dim);
+    assert!(chunks[0].iter().all(|v| v.is_finite()));
+    let mut server = Command::new(oflow_bin())
+        .args(["serve", "--policy", s(&policy), "--port", "0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(server.stdout.take().unwrap()),
+        &mut line,
+    )
+    .unwrap();
+    let port = line.trim().rsplit(':').next().unwrap().to_string();
+    let health = (|| -> std::io::Result<String> {
+        use std::io::{Read, Write};
+        let mut stream = std::net::TcpStream::connect(format!("127.0.0.1:{port}"))?;
+        stream.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")?;
+        let mut answer = String::new();
+        stream.read_to_string(&mut answer)?;
+        Ok(answer)
+    })();
+    let _ = server.kill();
+    let _ = server.wait();
+    let health = health.unwrap();
+    assert!(health.starts_with("HTTP/1.1 200"), "{line} {health}");
+
+    // A shard that changed is refused by name, with both hashes; the original folder, given
+    // with --backbone-checkpoint, holds the recorded files.
+    let shard = groot.join("model-00002-of-00002.safetensors");
+    let mut changed = std::fs::read(&shard).unwrap();
+    let last = changed.len() - 1;
+    changed[last] ^= 1;
+    std::fs::write(&shard, &changed).unwrap();
+    let e = failure(&[
+        "eval",
+        "--policy",
+        s(&policy),
+        "--task",
+        "reach",
+        "--episodes",
+        "1",
+    ]);
+    assert!(
+        e.contains("model-00002-of-00002.safetensors")
+            && e.contains(
+                files["checkpoint/model-00002-of-00002.safetensors"]
+                    .as_str()
+                    .unwrap()
+            )
+            && e.contains("--backbone-checkpoint"),
+        "{e}"
+    );
+    let moved = eval(
+        &policy,
+        "reach",
+        "1",
+        &["--backbone-checkpoint", s(&fixture.join("groot"))],
+    );
+    assert_eq!(moved["episodes"], 1, "{moved}");
+    assert_eq!(
+        moved["tasks"], report["tasks"],
+        "the same files give the same episode"
+    );
+
+    // A backbone whose features are not the head's width is refused before training.
+    policy_config["policy"]["head"]
+        .as_table_mut()
+        .unwrap()
+        .insert("backbone_embedding_dim".into(), toml::Value::from(32));
+    policy_config["policy"]["head"]
+        .as_table_mut()
+        .unwrap()
+        .insert("vl_head_dim".into(), toml::Value::from(16));
+    std::fs::write(&groot_config, toml::to_string(&policy_config).unwrap()).unwrap();
+    copy_folder(&fixture.join("groot"), &groot);
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        s(&groot_config),
+        "--foresight",
+        s(&foresight),
+        "--run-dir",
+        s(&dir.join("too-wide")),
+    ]);
+    assert!(
+        e.contains("20 wide") && e.contains("backbone_embedding_dim"),
+        "{e}"
+    );
+
+    // --init from a GR00T N1.5 checkpoint folder: the published action-head names, in two
+    // shards with an index (beside a backbone tensor the head ignores).
+    let head_fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/gr00t");
+    let published = dir.join("gr00t-n1.5");
+    std::fs::create_dir_all(&published).unwrap();
+    let mut head: Vec<_> = tensors_of(&head_fixture.join("weights.safetensors"))
+        .into_iter()
+        .map(|(n, d, sh, b)| (format!("action_head.{n}"), d, sh, b))
+        .collect();
+    head.sort_by(|a, b| a.0.cmp(&b.0));
+    let second = head.split_off(head.len() / 2);
+    let mut first = head;
+    first.push((
+        "backbone.eagle_linear.bias".into(),
+        safetensors::Dtype::F32,
+        vec![2],
+        vec![0; 8],
+    ));
+    let mut weight_map = serde_json::Map::new();
+    for (name, tensors) in [
+        ("model-00001-of-00002.safetensors", &first),
+        ("model-00002-of-00002.safetensors", &second),
+    ] {
+        write_tensors(&published.join(name), tensors);
+        for t in tensors.iter() {
+            weight_map.insert(t.0.clone(), Value::from(name));
+        }
+    }
+    std::fs::write(
+        published.join("model.safetensors.index.json"),
+        serde_json::json!({"metadata": {}, "weight_map": weight_map}).to_string(),
+    )
+    .unwrap();
+    std::fs::copy(
+        head_fixture.join("config.json"),
+        published.join("config.json"),
+    )
+    .unwrap();
+    let head_config: Value =
+        serde_json::from_str(&std::fs::read_to_string(head_fixture.join("config.json")).unwrap())
+            .unwrap();
+    let dit = &head_config["diffusion_model_cfg"];
+    let vl = &head_config["vl_self_attention_cfg"];
+    let init_config = format!(
+        "[policy]\nvariant = \"plain\"\nvl = {{ pool = 2, max_words = 16, buckets = 256 }}\n\n\
+         [policy.head]\nhidden_size = {}\ninput_embedding_dim = {}\nbackbone_embedding_dim = {}\n\
+         max_num_embodiments = {}\nnum_target_vision_tokens = {}\nmax_seq_len = {}\n\
+         max_state_dim = {}\naction_dim = {}\ndit_layers = {}\ndit_heads = {}\ndit_head_dim = {}\n\
+         vl_layers = {}\nvl_heads = {}\nvl_head_dim = {}\nnum_inference_timesteps = 4\n\n\
+         [train]\nsteps = 1\nbatch_size = 4\nlr = 1e-12\nweight_decay = 0.0\nseed = 0\ncheckpoint_every = 1\n",
+        head_config["hidden_size"],
+        head_config["input_embedding_dim"],
+        head_config["backbone_embedding_dim"],
+        head_config["max_num_embodiments"],
+        head_config["num_target_vision_tokens"],
+        head_config["max_seq_len"],
+        head_config["max_state_dim"],
+        head_config["max_action_dim"],
+        dit["num_layers"],
+        dit["num_attention_heads"],
+        dit["attention_head_dim"],
+        vl["num_layers"],
+        vl["num_attention_heads"],
+        vl["attention_head_dim"],
+    );
+    let init_toml = dir.join("gr00t-init.toml");
+    std::fs::write(&init_toml, init_config).unwrap();
+    let from_gr00t = dir.join("from-gr00t");
+    ok(&[
+        "train-policy",
+        "--config",
+        s(&init_toml),
+        "--foresight",
+        s(&foresight),
+        "--init",
+        s(&published),
+        "--run-dir",
+        s(&from_gr00t),
+    ]);
+    let trained = tensors_of(&from_gr00t.join("policy.safetensors"));
+    let published_head = tensors_of(&head_fixture.join("weights.safetensors"));
+    // (published name, the policy file's name: burn's, where LayerNorm's weight is gamma)
+    for (name, stored) in [
+        (
+            "model.transformer_blocks.0.attn1.to_q.bias",
+            "action_head.model.transformer_blocks.0.attn1.to_q.bias",
+        ),
+        ("vlln.weight", "action_head.vlln.gamma"),
+    ] {
+        let want = &published_head.iter().find(|t| t.0 == name).unwrap().3;
+        let got = &trained
+            .iter()
+            .find(|t| t.0 == stored)
+            .unwrap_or_else(|| panic!("{stored} in the policy"))
+            .3;
+        let f = |b: &[u8]| -> Vec<f32> {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        };
+        let diff = f(want)
+            .iter()
+            .zip(f(got))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(diff < 1e-6, "{name}: {diff}");
+    }
+    // A folder whose head does not fit the configured one is refused by tensor.
+    let e = failure(&[
+        "train-policy",
+        "--config",
+        &config("tiny-policy.toml"),
+        "--variant",
+        "plain",
+        "--foresight",
+        s(&foresight),
+        "--init",
+        s(&published),
+        "--run-dir",
+        s(&dir.join("misfit")),
+    ]);
+    assert!(e.contains("gr00t-n1.5") && e.contains("has shape"), "{e}");
+}

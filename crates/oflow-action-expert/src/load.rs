@@ -7,10 +7,14 @@
 //! `ff.proj_in`, `ff.proj_out`. burn-store's PyTorch adapter transposes `nn.Linear` weights
 //! and renames LayerNorm `weight`/`bias`.
 
-use std::path::Path;
+use std::collections::{BTreeSet, HashSet};
+use std::path::{Path, PathBuf};
 
-use burn::store::{KeyRemapper, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
-use burn::tensor::Device;
+use burn::store::{
+    FloatCastAdapter, KeyRemapper, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter,
+    SafetensorsStore,
+};
+use burn::tensor::{DType, Device};
 use oflow_nn::store::load_problems;
 
 use crate::{ActionExpertError, ActionHead, ActionHeadConfig};
@@ -37,43 +41,84 @@ pub fn load_gr00t(
     path: &Path,
     device: &Device,
 ) -> Result<ActionHead, ActionExpertError> {
-    if !path.exists() {
-        return Err(ActionExpertError::Io {
-            path: path.to_path_buf(),
-            message: "no such file (expected GR00T-N1.5 action-head weights in safetensors)".into(),
-        });
-    }
     let mut head = config.init(0, device)?;
-    let mut remapper = KeyRemapper::new();
-    for (pattern, replacement) in REMAP {
-        remapper = remapper
-            .add_pattern(*pattern, *replacement)
-            .map_err(|e| ActionExpertError::Config(format!("remap pattern {pattern}: {e}")))?;
-    }
-    let mut store = SafetensorsStore::from_file(path)
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .remap(remapper)
-        .validate(false)
-        .allow_partial(true);
-    let result = head
-        .load_from(&mut store)
-        .map_err(|e| ActionExpertError::Weights {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-    // The object branch is absent from GR00T checkpoints (it keeps its zero values), and
-    // backbone keys keep their own prefix after the remap; only head keys must match.
-    let problems = load_problems(
-        &result,
-        "the action head",
-        crate::is_object_branch_key,
-        |p| p.starts_with("backbone.") || p.starts_with("_groot_model.backbone"),
-    );
-    if !problems.is_empty() {
-        return Err(ActionExpertError::Weights {
-            path: path.to_path_buf(),
-            message: problems.join("; "),
-        });
-    }
+    fill_gr00t(&mut head, &[path.to_path_buf()])?;
     Ok(head)
+}
+
+/// Fill an existing head (its object branch keeps its values) from the weight files of a
+/// GR00T-N1.5 checkpoint: one file, or every shard of a sharded one. A head tensor found in
+/// no file is missing; an action-head tensor of any file that the head has no place for, or
+/// whose shape differs, is an error; bf16 / f16 tensors are cast to the head's f32.
+pub fn fill_gr00t(head: &mut ActionHead, files: &[PathBuf]) -> Result<(), ActionExpertError> {
+    if files.is_empty() {
+        return Err(ActionExpertError::Config(
+            "no weight files given for the GR00T action head".into(),
+        ));
+    }
+    let mut applied: HashSet<String> = HashSet::new();
+    let mut missing: BTreeSet<String> = BTreeSet::new();
+    let mut problems = Vec::new();
+    for path in files {
+        if !path.is_file() {
+            return Err(ActionExpertError::Io {
+                path: path.clone(),
+                message: "no such file (expected GR00T-N1.5 action-head weights in safetensors)"
+                    .into(),
+            });
+        }
+        let mut remapper = KeyRemapper::new();
+        for (pattern, replacement) in REMAP {
+            remapper = remapper
+                .add_pattern(*pattern, *replacement)
+                .map_err(|e| ActionExpertError::Config(format!("remap pattern {pattern}: {e}")))?;
+        }
+        let mut store = SafetensorsStore::from_file(path)
+            // Published checkpoints are bf16; the head computes in f32.
+            .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
+            .remap(remapper)
+            .validate(false)
+            .allow_partial(true);
+        let result = head
+            .load_from(&mut store)
+            .map_err(|e| ActionExpertError::Weights {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+        applied.extend(result.applied.iter().cloned());
+        missing.extend(result.missing.iter().map(|(p, _)| p.clone()));
+        // The object branch is absent from GR00T checkpoints (it keeps its values), and
+        // backbone keys keep their own prefix after the remap; only head keys must match.
+        // Missing tensors are judged over all files, below.
+        let found = load_problems(
+            &result,
+            "the action head",
+            |_| true,
+            |p| p.starts_with("backbone.") || p.starts_with("_groot_model.backbone"),
+        );
+        problems.extend(found.into_iter().map(|p| match files {
+            [_] => p,
+            _ => format!(
+                "{}: {p}",
+                path.file_name().unwrap_or_default().to_string_lossy()
+            ),
+        }));
+    }
+    problems.extend(
+        missing
+            .iter()
+            .filter(|p| !applied.contains(*p) && !crate::is_object_branch_key(p))
+            .map(|p| format!("tensor '{p}' is missing")),
+    );
+    if problems.is_empty() {
+        return Ok(());
+    }
+    let path = match files {
+        [one] => one.clone(),
+        _ => files[0].parent().map(Path::to_path_buf).unwrap_or_default(),
+    };
+    Err(ActionExpertError::Weights {
+        path,
+        message: problems.join("; "),
+    })
 }

@@ -34,9 +34,8 @@ pub struct OpenLoopArgs {
     /// Seed of the sampling noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Redirect the DINOv2 weights folder recorded in the policy.
-    #[arg(long)]
-    encoder_weights: Option<PathBuf>,
+    #[command(flatten)]
+    folders: crate::policy_cmd::WeightFolders,
     /// Show each frame the image of the same frame of the next episode of its task (states,
     /// instructions and noise unchanged): an unchanged error means the policy ignores its camera.
     #[arg(long)]
@@ -63,9 +62,8 @@ pub fn run(args: OpenLoopArgs) -> Result<()> {
     if args.stride == 0 || args.batch == 0 {
         bail!("--stride and --batch must be at least 1");
     }
-    let policy =
-        crate::policy_cmd::load_policy(&args.policy, args.encoder_weights.clone(), &args.device)
-            .with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    let policy = crate::policy_cmd::load_policy(&args.policy, &args.folders, &args.device)
+        .with_context(|| format!("loading the policy {}", args.policy.display()))?;
     let dataset = LeRobotDataset::open(&args.dataset)?;
     let state_key = policy.spec().observation.state_key();
     if !dataset.features().contains_key(state_key) {

@@ -250,11 +250,15 @@ fn plain_encoder(
     }
 }
 
+/// The data and frozen stages of a stage-II config; `backbone`: load GR00T's backbone of a
+/// `[policy] backbone` and compute its features of every frame (training needs them, the
+/// foresight rollouts do not).
 fn open_inputs(
     config: &PolicyRunConfig,
     inputs: &PolicyInputArgs,
     plain_encoder: Option<oflow_encoder::EncoderSpec>,
     run_dir: Option<&Path>,
+    backbone: bool,
 ) -> Result<Stage2Inputs> {
     let device = oflow_core::device::parse_device(&inputs.device)?;
     let foresight_path = config.foresight.checkpoint.clone();
@@ -310,13 +314,13 @@ fn open_inputs(
         bar.finish_and_clear();
         LatentCache::open(&cache_dir)?
     };
-    let data = PolicyData::new(
+    let mut data = PolicyData::new(
         &dataset,
         cache,
         config.policy.head.action_horizon,
         config.policy.observation,
     )?;
-    let frozen = match (&foresight_path, plain_encoder) {
+    let mut frozen = match (&foresight_path, plain_encoder) {
         (Some(path), _) => load_foresight(
             path,
             config.policy.factorizer.clone(),
@@ -326,6 +330,35 @@ fn open_inputs(
         (None, Some(spec)) => Frozen::encoder_only(spec, data.cache(), &device)?,
         (None, None) => unreachable!("checked by plain_encoder"),
     };
+    if let Some(folders) = config.policy.backbone.as_ref().filter(|_| backbone) {
+        let started = std::time::Instant::now();
+        let backbone = oflow_trainer::backbone::load_backbone(folders, &device)?;
+        eprintln!(
+            "GR00T backbone from {} and {} ({}-wide features), loaded in {:.1} s",
+            backbone.spec().checkpoint.display(),
+            backbone.spec().eagle.display(),
+            backbone.width(),
+            started.elapsed().as_secs_f64()
+        );
+        let bar = crate::progress(data.len() as u64, "backbone");
+        data.compute_backbone_features(&dataset, &backbone, &device, |done, _| {
+            bar.set_position(done as u64)
+        })?;
+        bar.finish_and_clear();
+        if let Some(features) = data.backbone_features() {
+            let [frames, tokens, width] = features.shape();
+            eprintln!(
+                "backbone features ({frames} frames × {tokens} tokens × {width}) {} {}",
+                if features.reused() {
+                    "read from"
+                } else {
+                    "written to"
+                },
+                features.path().display()
+            );
+        }
+        frozen.backbone = Some(backbone);
+    }
     Ok(Stage2Inputs {
         dataset_dir,
         data,
@@ -359,7 +392,7 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         data,
         frozen,
         device,
-    } = open_inputs(&config, &args.inputs, encoder, Some(&run_dir))?;
+    } = open_inputs(&config, &args.inputs, encoder, Some(&run_dir), true)?;
     let stage = PolicyTrainConfig {
         policy: config.policy.clone(),
         train: config.train.clone(),
@@ -463,7 +496,7 @@ pub fn precompute_rollouts(args: PrecomputeRolloutsArgs) -> Result<()> {
         data,
         frozen,
         device,
-    } = open_inputs(&config, &args.inputs, encoder, None)?;
+    } = open_inputs(&config, &args.inputs, encoder, None, false)?;
     let stage = PolicyTrainConfig {
         policy: config.policy.clone(),
         train: config.train.clone(),
@@ -536,9 +569,8 @@ pub struct EvalArgs {
     /// Folder for the GIFs.
     #[arg(long)]
     gif_dir: Option<PathBuf>,
-    /// Redirect the DINOv2 weights folder recorded in the policy.
-    #[arg(long)]
-    encoder_weights: Option<PathBuf>,
+    #[command(flatten)]
+    folders: crate::policy_cmd::WeightFolders,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -547,17 +579,30 @@ pub struct EvalArgs {
     device: String,
 }
 
-/// A policy file for inference (eval, open-loop, serve) on a `--device`, with the DINOv2 weights
-/// optionally redirected.
-pub(crate) fn load_policy(
-    path: &Path,
-    encoder_weights: Option<PathBuf>,
-    device: &str,
-) -> Result<Policy> {
+/// Folders a policy names that may have moved since training (their identity must still
+/// match what the policy recorded).
+#[derive(Args, Clone, Debug, Default)]
+pub struct WeightFolders {
+    /// Redirect the DINOv2 weights folder recorded in the policy.
+    #[arg(long)]
+    pub encoder_weights: Option<PathBuf>,
+    /// Redirect the GR00T N1.5 checkpoint folder of a policy on GR00T's backbone.
+    #[arg(long, value_name = "DIR")]
+    pub backbone_checkpoint: Option<PathBuf>,
+    /// Redirect the Eagle processor folder of a policy on GR00T's backbone.
+    #[arg(long, value_name = "DIR")]
+    pub backbone_eagle: Option<PathBuf>,
+}
+
+/// A policy file for inference (eval, open-loop, serve) on a `--device`, with the folders it
+/// names optionally redirected.
+pub(crate) fn load_policy(path: &Path, folders: &WeightFolders, device: &str) -> Result<Policy> {
     let device = oflow_core::device::parse_device(device)?;
     let options = LoadOptions {
-        encoder_weights,
+        encoder_weights: folders.encoder_weights.clone(),
         expect_foresight: None,
+        backbone_checkpoint: folders.backbone_checkpoint.clone(),
+        backbone_eagle: folders.backbone_eagle.clone(),
     };
     Ok(Policy::load(path, &options, &device)?)
 }
@@ -593,7 +638,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     if args.gifs > 0 && args.gif_dir.is_none() {
         bail!("--gifs {} needs --gif-dir DIR", args.gifs);
     }
-    let mut policy = load_policy(&args.policy, args.encoder_weights.clone(), &args.device)?;
+    let mut policy = load_policy(&args.policy, &args.folders, &args.device)?;
     policy.set_noise_scale(args.noise_scale)?;
     // The privileged diagnostic reads the simulator's environment state instead of the robot
     // state (and masks the image); it is evaluated the same way and labeled in the report.

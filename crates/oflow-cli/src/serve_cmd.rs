@@ -43,9 +43,8 @@ pub struct ServeArgs {
     /// Seed of the sampling noise (model call k uses seed + k).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Redirect the DINOv2 weights folder recorded in the policy.
-    #[arg(long)]
-    encoder_weights: Option<PathBuf>,
+    #[command(flatten)]
+    folders: crate::policy_cmd::WeightFolders,
     /// Compute device.
     #[arg(long, default_value = "flex")]
     device: String,
@@ -58,9 +57,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
     if !(args.batch_window_ms.is_finite() && args.batch_window_ms >= 0.0) {
         bail!("--batch-window-ms must be a non-negative number of milliseconds");
     }
-    let policy =
-        crate::policy_cmd::load_policy(&args.policy, args.encoder_weights.clone(), &args.device)
-            .with_context(|| format!("loading the policy {}", args.policy.display()))?;
+    let policy = crate::policy_cmd::load_policy(&args.policy, &args.folders, &args.device)
+        .with_context(|| format!("loading the policy {}", args.policy.display()))?;
     if policy.history_frames() > 1 {
         // A request carries one image; a client of the openpi protocol has no key for the
         // earlier frames, and the server cannot keep them (it is asked every few steps, not

@@ -31,7 +31,7 @@ pub struct TokenizeArgs {
     #[arg(long)]
     eagle: PathBuf,
     /// The instruction (LeRobot's task string), written into the prompt as Python's
-    /// str([instruction]).
+    /// `str([instruction])`.
     #[arg(long)]
     prompt: String,
     /// How many images (camera views) precede the instruction.

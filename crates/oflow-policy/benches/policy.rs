@@ -65,6 +65,7 @@ fn spec(size: &Size) -> PolicySpec {
         embodiment: 0,
         observation: Default::default(),
         object_place_dim: 0,
+        backbone: None,
     };
     spec.head.objects = spec.object_branch();
     spec

@@ -1,13 +1,14 @@
-//! The frozen part of a policy: from raw encoder latents (and instructions) to what the
-//! action expert is conditioned on. The trainer and [`crate::Policy`] both go through
+//! The frozen part of a policy: from raw encoder latents (or, with GR00T's backbone, camera
+//! images) and instructions to what the action expert is conditioned on. The trainer and [`crate::Policy`] both go through
 //! [`Conditioner`], so training features and inference features are computed by one code
 //! path (the trainer may compute them once per frame and keep them).
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use oflow_action_expert::ObjectTokens;
-use oflow_vl::{StandIn, VlTokens};
+use oflow_vl::{GrootBackbone, RgbImage, StandIn, VlTokens};
 use rand_chacha::ChaCha8Rng;
 
 use crate::objects::{append_places, patch_place};
@@ -22,13 +23,17 @@ pub struct FrozenTimings {
     pub factorize_ms: f64,
 }
 
-/// VL stand-in plus the variant's object tokens.
+/// ψ (the VL stand-in or GR00T's backbone) plus the variant's object tokens.
 #[derive(Debug, Clone)]
 pub struct Conditioner {
     variant: Variant,
     grid: [usize; 2],
     patch_pool: usize,
     vl: StandIn,
+    /// GR00T's backbone, for a spec with [`PolicySpec::backbone`] ([`Conditioner::with_backbone`]).
+    backbone: Option<Arc<GrootBackbone>>,
+    /// Whether the spec names a backbone (ψ then comes from images, never from latents).
+    wants_backbone: bool,
     objects: Option<ForesightObjects>,
     /// The privileged diagnostic masks the image tokens out.
     image_tokens: bool,
@@ -58,6 +63,8 @@ impl Conditioner {
             grid: spec.grid,
             patch_pool: spec.patch_pool,
             vl: StandIn::new(spec.vl.clone(), device),
+            backbone: None,
+            wants_backbone: spec.backbone.is_some(),
             objects: objects
                 .map(|o| o.with_place_code(spec.object_place_dim))
                 .transpose()?,
@@ -65,6 +72,72 @@ impl Conditioner {
             history: spec.history_frames(),
             history_stride: spec.history_stride(),
         })
+    }
+
+    /// Give a spec with [`PolicySpec::backbone`] its loaded backbone, whose features must be
+    /// as wide as the head's `backbone_embedding_dim` (`width`).
+    pub fn with_backbone(
+        mut self,
+        backbone: Arc<GrootBackbone>,
+        width: usize,
+    ) -> Result<Self, PolicyError> {
+        if !self.wants_backbone {
+            return Err(PolicyError::Config(
+                "this policy's ψ is the stand-in: its spec names no backbone".into(),
+            ));
+        }
+        if backbone.width() != width {
+            return Err(PolicyError::Config(format!(
+                "{}: the backbone's features are {} wide (backbone_cfg.project_to_dim), \
+                 head.backbone_embedding_dim is {width}",
+                backbone.spec().checkpoint.display(),
+                backbone.width()
+            )));
+        }
+        self.backbone = Some(backbone);
+        Ok(self)
+    }
+
+    /// GR00T's backbone, when the spec names one and it was given.
+    pub fn backbone(&self) -> Option<&Arc<GrootBackbone>> {
+        self.backbone.as_ref()
+    }
+
+    /// Whether ψ comes from GR00T's backbone (camera images) rather than the stand-in.
+    pub fn uses_backbone(&self) -> bool {
+        self.wants_backbone
+    }
+
+    /// ψ from GR00T's backbone: each observation's current camera image and instruction.
+    ///
+    /// # Shapes
+    /// `images.len() = instructions.len() = B` → tokens `[B, T, V]` with mask `[B, T]`.
+    pub fn vl_from_images(
+        &self,
+        images: &[RgbImage<'_>],
+        instructions: &[&str],
+        device: &Device,
+    ) -> Result<VlTokens, PolicyError> {
+        let Some(backbone) = &self.backbone else {
+            return Err(PolicyError::Config(if self.wants_backbone {
+                "the policy's backbone was not loaded (Conditioner::with_backbone)".into()
+            } else {
+                "this policy's ψ is the stand-in, computed from latents (Conditioner::vl)".into()
+            }));
+        };
+        if images.len() != instructions.len() {
+            return Err(PolicyError::Shape(format!(
+                "{} images for {} instructions",
+                images.len(),
+                instructions.len()
+            )));
+        }
+        let observations: Vec<(&[RgbImage<'_>], &str)> = images
+            .iter()
+            .zip(instructions)
+            .map(|(image, text)| (std::slice::from_ref(image), *text))
+            .collect();
+        Ok(backbone.encode(&observations, device)?)
     }
 
     /// The variant.
@@ -94,6 +167,13 @@ impl Conditioner {
     /// # Shapes
     /// `latents`: raw `[B, L, C]` → tokens `[B, T, V]` with mask `[B, T]`.
     pub fn vl(&self, latents: Tensor<3>, instructions: &[&str]) -> Result<VlTokens, PolicyError> {
+        if self.wants_backbone {
+            return Err(PolicyError::Config(
+                "this policy's ψ comes from GR00T's backbone, which reads camera images \
+                 (Conditioner::vl_from_images), not latents"
+                    .into(),
+            ));
+        }
         let vl = self.vl.encode(latents, self.grid, instructions)?;
         if self.image_tokens {
             return Ok(vl);

@@ -2,8 +2,9 @@
 //! which turns camera images, robot states and instructions into un-normalized 16-step action
 //! chunks with everything inside: the image encoder, the frozen foresight rollout
 //! ([`ForesightObjects`]: standardize, roll out M frames, de-normalize back to the raw latent
-//! space the paper clusters, factorize into hierarchical prototypes), the VL stand-in, the
-//! action expert and the min-max normalization ([`Normalization`]). [`Conditioner`] is the
+//! space the paper clusters, factorize into hierarchical prototypes), ψ (the embedded VL
+//! stand-in, or GR00T N1.5's Eagle backbone from folders the file names and pins by SHA-256),
+//! the action expert and the min-max normalization ([`Normalization`]). [`Conditioner`] is the
 //! frozen part shared with the stage-II trainer, so training and inference compute the same
 //! features; [`Variant`] selects the paper's ablations (`no-foresight`, `no-oa`, `plain`).
 //!
@@ -80,7 +81,7 @@ pub enum PolicyError {
     /// The action expert.
     #[error(transparent)]
     ActionExpert(#[from] oflow_action_expert::ActionExpertError),
-    /// The VL stand-in.
+    /// The VL stand-in or GR00T's backbone.
     #[error(transparent)]
     Vl(#[from] oflow_vl::VlError),
     /// The encoder.

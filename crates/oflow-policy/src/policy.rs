@@ -1,8 +1,9 @@
 //! [`Policy`]: a loaded `policy.safetensors` and its inference, images and states in,
 //! un-normalized action chunks out, with every stage inside (encoder, foresight rollout,
-//! factorization, VL stand-in, action expert, normalization).
+//! factorization, VL stand-in or GR00T's backbone, action expert, normalization).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -23,6 +24,11 @@ pub struct LoadOptions {
     pub encoder_weights: Option<PathBuf>,
     /// Refuse the policy unless it was trained with this stage-I checkpoint (by SHA-256).
     pub expect_foresight: Option<PathBuf>,
+    /// For a policy on GR00T's backbone: read it from this GR00T checkpoint folder instead
+    /// of the recorded one (every file's SHA-256 must still match).
+    pub backbone_checkpoint: Option<PathBuf>,
+    /// Likewise, the Eagle processor folder.
+    pub backbone_eagle: Option<PathBuf>,
 }
 
 /// One observation.
@@ -51,7 +57,8 @@ pub struct Latency {
     pub foresight_ms: f64,
     /// Hierarchical K-means (or `no-oa` pooling).
     pub factorize_ms: f64,
-    /// VL stand-in, `vlln` and the VL self-attention, state encoding.
+    /// ψ (the VL stand-in, or GR00T's backbone on the camera image), `vlln` and the VL
+    /// self-attention, state encoding.
     pub vl_ms: f64,
     /// The action expert's Euler steps and de-normalization.
     pub action_ms: f64,
@@ -151,7 +158,30 @@ impl Policy {
                 encoder.identity().label
             )));
         }
+        let backbone = match &mut spec.backbone {
+            None => None,
+            Some(b) => {
+                b.resolve_paths(path.parent().unwrap_or(Path::new("")));
+                if let Some(dir) = &options.backbone_checkpoint {
+                    b.checkpoint = dir.clone();
+                }
+                if let Some(dir) = &options.backbone_eagle {
+                    b.eagle = dir.clone();
+                }
+                Some(Arc::new(oflow_vl::GrootBackbone::load(b, device).map_err(
+                    |e| {
+                        bad(format!(
+                            "loading its GR00T backbone: {e} (pass --backbone-checkpoint DIR / \
+                         --backbone-eagle DIR if the folders moved)"
+                        ))
+                    },
+                )?))
+            }
+        };
         let mut policy = Self::from_parts(spec, normalization, weights, encoder, device)?;
+        if let Some(backbone) = backbone {
+            policy.set_backbone(backbone)?;
+        }
         policy.path = path.to_path_buf();
         policy.foresight_sha256 = foresight_sha256;
         Ok(policy)
@@ -207,6 +237,19 @@ impl Policy {
             device: device.clone(),
             noise_scale: 1.0,
         })
+    }
+
+    /// Give a policy on GR00T's backbone ([`PolicySpec::backbone`]) the loaded backbone
+    /// ([`Policy::load`] does this itself).
+    pub fn set_backbone(
+        &mut self,
+        backbone: Arc<oflow_vl::GrootBackbone>,
+    ) -> Result<(), PolicyError> {
+        self.conditioner = self
+            .conditioner
+            .clone()
+            .with_backbone(backbone, self.spec.head.backbone_embedding_dim)?;
+        Ok(())
     }
 
     /// Start the action sampler from `scale` times the standard Gaussian (default 1, GR00T's
@@ -395,7 +438,20 @@ impl Policy {
 
         let start = Instant::now();
         let instructions: Vec<&str> = inputs.iter().map(|i| i.instruction).collect();
-        let vl = self.conditioner.vl(latents, &instructions)?;
+        let vl = if self.conditioner.uses_backbone() {
+            let images: Vec<oflow_vl::RgbImage<'_>> = inputs
+                .iter()
+                .map(|i| oflow_vl::RgbImage {
+                    rgb: i.image.data,
+                    height: i.image.height as usize,
+                    width: i.image.width as usize,
+                })
+                .collect();
+            self.conditioner
+                .vl_from_images(&images, &instructions, &self.device)?
+        } else {
+            self.conditioner.vl(latents, &instructions)?
+        };
         let state = self.state_tensor(inputs.iter().map(|i| i.state));
         let ids = Tensor::<1, Int>::from_data(
             TensorData::new(vec![self.spec.embodiment as i64; b], [b]),

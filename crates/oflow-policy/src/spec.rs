@@ -1,5 +1,6 @@
 //! What a policy is made of, as stored in `oflow.config` of `policy.safetensors`: the variant,
-//! the action-head architecture, the factorizer, the VL stand-in, the encoder, the frozen
+//! the action-head architecture, the factorizer, the VL stand-in or GR00T N1.5's backbone,
+//! the encoder, the frozen
 //! foresight model's architecture and rollout, and the robot's state and action widths.
 //! Also the min-max normalization of states and actions.
 
@@ -7,7 +8,7 @@ use oflow_action_expert::{ActionHeadConfig, ObjectBranchConfig};
 use oflow_encoder::EncoderSpec;
 use oflow_factorization::FactorizerConfig;
 use oflow_foresight::{ForesightConfig, RolloutConfig};
-use oflow_vl::StandInConfig;
+use oflow_vl::{GrootBackboneSpec, StandInConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::PolicyError;
@@ -162,7 +163,9 @@ pub struct PolicySpec {
     pub factorizer: FactorizerConfig,
     /// `no-oa`: average-pool predicted patch tokens over `patch_pool × patch_pool` patches.
     pub patch_pool: usize,
-    /// The frozen VL stand-in.
+    /// The frozen VL stand-in. With [`PolicySpec::backbone`] only its `encoder_dim` (the
+    /// latent width the object tokens have) and `width` (= `head.backbone_embedding_dim`)
+    /// are read.
     pub vl: StandInConfig,
     /// The image encoder (DINOv2 weights referenced by path; their hash is in the identity).
     pub encoder: EncoderSpec,
@@ -192,6 +195,13 @@ pub struct PolicySpec {
     /// `plain` has no object tokens and ignores it.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub object_place_dim: usize,
+    /// GR00T N1.5's Eagle backbone for ψ instead of the stand-in: the current camera image
+    /// and the instruction through the checkpoint's SigLIP, connector and cut Qwen3, its
+    /// `backbone_features` [T, project_to_dim] as the VL tokens. Named by its two folders and
+    /// pinned by the SHA-256 of every file they hold that the features depend on; absent
+    /// (the default) for the stand-in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone: Option<GrootBackboneSpec>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -257,6 +267,13 @@ impl PolicySpec {
                  variant '{}' attends to object tokens of camera latents (use variant = \"plain\")",
                 self.variant.name()
             ));
+        }
+        if self.backbone.is_some() && self.observation != ObservationSource::Camera {
+            return bad(
+                "backbone: GR00T's backbone reads the camera; observation = \"environment-state\" \
+                 (the privileged diagnostic) uses the stand-in"
+                    .into(),
+            );
         }
         if self.head.objects != self.object_branch() {
             return bad(format!(
@@ -484,6 +501,7 @@ mod tests {
             embodiment: 0,
             observation: Default::default(),
             object_place_dim: 0,
+            backbone: None,
         };
         let stats = MinMax {
             min: vec![0.0, 0.0, 0.0],
@@ -553,6 +571,7 @@ mod tests {
             embodiment: 0,
             observation: Default::default(),
             object_place_dim: 0,
+            backbone: None,
         };
         spec.vl.width = spec.head.backbone_embedding_dim;
         spec.head.objects = spec.object_branch();

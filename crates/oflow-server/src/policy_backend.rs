@@ -35,6 +35,12 @@ impl Backend for PolicyBackend {
         if let Some(sha) = p.foresight_sha256() {
             info.push(("foresight_sha256".to_string(), sha.to_string()));
         }
+        if let Some(backbone) = &p.spec().backbone {
+            info.push((
+                "backbone".to_string(),
+                backbone.checkpoint.display().to_string(),
+            ));
+        }
         InputSpec {
             action_horizon: p.horizon(),
             action_dim: p.action_dim(),

@@ -6,9 +6,11 @@
 //! atomic checkpoints every N steps, exact resume (model, EMA, optimizer state and every random
 //! draw), `metrics.jsonl`, and a stop with a clear message on a non-finite loss. Stage II
 //! ([`stage2`]) trains the action expert of a policy on (frame, action chunk) pairs with the
-//! foresight model and the VL stand-in frozen (GR00T's AdamW recipe, Beta(1.5, 1) times,
-//! optional prototype precomputation, `--init` from a pretrained head) and writes a
-//! self-contained `policy.safetensors`; it resumes like stage I.
+//! foresight model and ψ frozen (the VL stand-in, or GR00T N1.5's backbone with its features
+//! computed once per frame by [`backbone`]; GR00T's AdamW recipe, Beta(1.5, 1) times,
+//! optional prototype precomputation, `--init` from a pretrained policy or a GR00T N1.5
+//! checkpoint folder's action head) and writes a self-contained `policy.safetensors`; it
+//! resumes like stage I.
 //!
 //! What it does not do: parse argv, collect or encode data, or draw progress bars; callers
 //! (the `oflow` CLI, xtask) do that and pass an observer for progress.
@@ -23,6 +25,7 @@
 //! assert!(schedule.at(999) < 1e-6);
 //! ```
 
+pub mod backbone;
 pub mod ema;
 pub mod rollouts;
 pub mod schedule;

@@ -133,7 +133,12 @@ pub fn write_rollouts(
     threads: usize,
     progress: impl Fn(usize) + Sync,
 ) -> Result<RolloutsSummary, TrainError> {
-    let spec = resolve_spec(&config.policy, frozen, data)?;
+    // The rollouts read latents only: ψ, the stand-in's or GR00T's backbone's, is not needed.
+    let template = crate::stage2::PolicyTemplate {
+        backbone: None,
+        ..config.policy.clone()
+    };
+    let spec = resolve_spec(&template, frozen, data)?;
     let conditioner = rollout_conditioner(&spec, frozen, device)?;
     let key = RolloutKey::of(&spec, config.train.seed, data, frozen);
     let n = data.len();

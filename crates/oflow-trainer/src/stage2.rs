@@ -1,4 +1,5 @@
-//! Stage II: train the action expert with the VL stand-in and the foresight model frozen.
+//! Stage II: train the action expert with ψ (the VL stand-in or GR00T's backbone) and the
+//! foresight model frozen.
 //!
 //! Samples are (frame, 16-step action chunk) pairs of every frame of every episode; chunks
 //! that run past the episode end repeat the last action and are masked. States and actions
@@ -46,12 +47,14 @@ use oflow_policy::{
     Conditioner, ForesightObjects, ForesightSpec, MinMax, Normalization, ObservationSource,
     PolicySpec, Variant, current_frame,
 };
-use oflow_vl::StandInConfig;
+use oflow_vl::{GrootBackbone, GrootBackboneSpec, StandInConfig};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 use crate::TrainError;
+use crate::backbone::BackboneFeatures;
 use crate::rollouts::{RolloutsFile, roll_out};
 use crate::schedule::{Decay, LrSchedule};
 use crate::stage1::{
@@ -111,6 +114,12 @@ pub struct PolicyTemplate {
     /// `ForesightSpec::history`.
     #[serde(default = "d_one", skip_serializing_if = "is_one")]
     pub foresight_history: usize,
+    /// GR00T N1.5's backbone for ψ instead of the stand-in: `{ checkpoint = "GROOT_DIR",
+    /// eagle = "EAGLE_DIR" }` (the trainer hashes their files into the policy; `files` is
+    /// filled in, never read from here). `head.backbone_embedding_dim` must equal its
+    /// `project_to_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone: Option<GrootBackboneSpec>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -256,6 +265,8 @@ pub struct Frozen {
     pub encoder_digest: String,
     /// The foresight model (required unless the variant is `plain`).
     pub foresight: Option<FrozenForesight>,
+    /// GR00T's backbone, for a `[policy] backbone` ([`crate::backbone::load_backbone`]).
+    pub backbone: Option<Arc<GrootBackbone>>,
 }
 
 impl Frozen {
@@ -273,6 +284,7 @@ impl Frozen {
             encoder,
             encoder_digest: built.identity().digest(),
             foresight: None,
+            backbone: None,
         })
     }
 
@@ -348,13 +360,14 @@ pub fn load_foresight(
             spec,
             stride,
         }),
+        backbone: None,
     })
 }
 
-struct Sample {
-    episode: usize,
-    frame: usize,
-    instruction: usize,
+pub(crate) struct Sample {
+    pub(crate) episode: usize,
+    pub(crate) frame: usize,
+    pub(crate) instruction: usize,
     state: Vec<f32>,
     actions: Vec<f32>,
     mask: Vec<bool>,
@@ -366,17 +379,43 @@ pub struct PolicyData {
     cache: LatentCache,
     /// Every frame's latents when they fit in [`IN_MEMORY_BYTES`] (else read per batch).
     resident: Option<Vec<f32>>,
-    samples: Vec<Sample>,
+    pub(crate) samples: Vec<Sample>,
     /// Each non-empty episode's samples (`samples` holds them episode by episode).
     episode_ranges: Vec<std::ops::Range<usize>>,
-    instructions: Vec<String>,
+    pub(crate) instructions: Vec<String>,
     state_dim: usize,
     action_dim: usize,
     normalization: Normalization,
     observation: ObservationSource,
+    /// ψ of every sample from GR00T's backbone ([`PolicyData::compute_backbone_features`]).
+    backbone_features: Option<BackboneFeatures>,
 }
 
 impl PolicyData {
+    /// ψ of every sample from GR00T's backbone, for a `[policy] backbone` run: read from the
+    /// table an earlier run left beside the latent cache, or computed and written there
+    /// ([`BackboneFeatures::load_or_compute`]). `dataset` must be the one the data was read
+    /// from. `progress` gets (frames done, frames) while computing.
+    pub fn compute_backbone_features(
+        &mut self,
+        dataset: &LeRobotDataset,
+        backbone: &GrootBackbone,
+        device: &Device,
+        progress: impl FnMut(usize, usize),
+    ) -> Result<(), TrainError> {
+        let identity = oflow_data::DatasetIdentity::of(dataset).map_err(data_err)?;
+        self.cache.check_dataset(&identity)?;
+        self.backbone_features = Some(BackboneFeatures::load_or_compute(
+            dataset, self, backbone, device, progress,
+        )?);
+        Ok(())
+    }
+
+    /// The backbone features, once computed.
+    pub fn backbone_features(&self) -> Option<&BackboneFeatures> {
+        self.backbone_features.as_ref()
+    }
+
     /// Read states (from `observation`'s key), actions and instructions of every episode of
     /// `dataset`, and check that `cache` was made from it.
     pub fn new(
@@ -482,6 +521,7 @@ impl PolicyData {
             action_dim,
             normalization,
             observation,
+            backbone_features: None,
         })
     }
 
@@ -579,7 +619,7 @@ fn draw(
         .collect()
 }
 
-fn data_err(e: oflow_data::DataError) -> TrainError {
+pub(crate) fn data_err(e: oflow_data::DataError) -> TrainError {
     TrainError::Data(e.to_string())
 }
 
@@ -625,6 +665,17 @@ pub fn resolve_spec(
         embodiment: template.embodiment,
         observation: data.observation,
         object_place_dim: template.object_place_dim,
+        backbone: match (&template.backbone, &frozen.backbone) {
+            (None, _) => None,
+            (Some(_), Some(b)) => Some(b.spec().clone()),
+            (Some(folders), None) => {
+                return Err(TrainError::Config(format!(
+                    "[policy] backbone names GR00T's backbone in {}, but it was not loaded \
+                     (Frozen::backbone, from oflow_trainer::backbone::load_backbone)",
+                    folders.checkpoint.display()
+                )));
+            }
+        },
     };
     if template.observation != data.observation {
         return Err(TrainError::Config(format!(
@@ -837,7 +888,41 @@ pub fn train_policy(
         )));
     }
     let spec = resolve_spec(&config.policy, frozen, data)?;
-    check_instruction_words(data, &spec.vl)?;
+    let backbone_features = match &spec.backbone {
+        None => {
+            check_instruction_words(data, &spec.vl)?;
+            None
+        }
+        Some(b) => {
+            let features = data.backbone_features.as_ref().ok_or_else(|| {
+                TrainError::Config(
+                    "[policy] backbone: the data holds no backbone features \
+                     (PolicyData::compute_backbone_features)"
+                        .into(),
+                )
+            })?;
+            if features.digest() != b.digest() || features.shape()[0] != data.len() {
+                return Err(TrainError::Config(format!(
+                    "the data's backbone features ({} frames, backbone {}) are not this run's \
+                     ({} frames, backbone {})",
+                    features.shape()[0],
+                    features.digest(),
+                    data.len(),
+                    b.digest()
+                )));
+            }
+            let [_, _, width] = features.shape();
+            if width != spec.head.backbone_embedding_dim {
+                return Err(TrainError::Config(format!(
+                    "{}: the backbone's features are {width} wide (backbone_cfg.project_to_dim), \
+                     [policy.head] backbone_embedding_dim is {}",
+                    b.checkpoint.display(),
+                    spec.head.backbone_embedding_dim
+                )));
+            }
+            Some(features)
+        }
+    };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let mut full = match resolved_config {
         serde_json::Value::Object(map) => map,
@@ -877,7 +962,11 @@ pub fn train_policy(
             sha.to_string(),
         );
     }
-    if let Some(init) = &options.init {
+    if let Some(init) = options.init.as_deref().filter(|p| p.is_dir()) {
+        // A GR00T N1.5 checkpoint folder: its action head, trained outside oflow.
+        metadata.insert(checkpoint::KEY_INIT_SHA256.into(), groot_init_sha256(init)?);
+        metadata.insert(checkpoint::KEY_INIT_STEPS.into(), "0".into());
+    } else if let Some(init) = &options.init {
         // Provenance of a continued policy: what it started from, and that file's training.
         let header = checkpoint::read_header(init)?;
         // A file without provenance (no key) counts as 0 steps; a malformed count is refused,
@@ -935,9 +1024,16 @@ pub fn train_policy(
             )));
         }
         let mut head = spec.head.init(t.seed, &train_device)?;
-        if let Some(init) = &options.init {
-            let header = checkpoint::init_head_from(init, &mut head)?;
-            check_init(init, &header, &spec, frozen)?;
+        match &options.init {
+            Some(dir) if dir.is_dir() => {
+                let files = oflow_vl::weights::checkpoint_files(dir)?;
+                oflow_action_expert::load::fill_gr00t(&mut head, &files)?;
+            }
+            Some(init) => {
+                let header = checkpoint::init_head_from(init, &mut head)?;
+                check_init(init, &header, &spec, frozen)?;
+            }
+            None => {}
         }
         let _ = std::fs::remove_file(&metrics_path);
         (stable_param_ids(head), optimizer(t), 0)
@@ -1009,7 +1105,10 @@ pub fn train_policy(
             .iter()
             .map(|&i| data.instructions[data.samples[i].instruction].as_str())
             .collect();
-        let vl = conditioner.vl(latents, &instructions)?;
+        let vl = match backbone_features {
+            Some(features) => features.batch(&picks, &frozen_device)?,
+            None => conditioner.vl(latents, &instructions)?,
+        };
         let objects = match &precomputed {
             Some(p) => Some(p.batch(&picks, &train_device)),
             None => conditioner
@@ -1102,6 +1201,17 @@ pub fn train_policy(
     })
 }
 
+/// What a policy started from a GR00T checkpoint folder records as its `--init` hash: the
+/// SHA-256 of the shard index (which names every shard), or of the single weight file.
+fn groot_init_sha256(dir: &Path) -> Result<String, TrainError> {
+    let index = dir.join("model.safetensors.index.json");
+    if index.is_file() {
+        return Ok(sha256_file(&index)?);
+    }
+    let files = oflow_vl::weights::checkpoint_files(dir)?;
+    Ok(sha256_file(&files[0])?)
+}
+
 /// The stand-in reads an instruction's first `max_words` words and drops the rest, so an
 /// instruction of the training data longer than that would be learned without its tail (in
 /// `conveyor-pick`'s 14 words, the zone's color is the 13th).
@@ -1168,6 +1278,25 @@ fn check_init(
         && spec.vl.max_words >= init.vl.max_words
         && (init.vl.word_position_dim == 0
             || init.vl.word_position_dim == spec.vl.word_position_dim);
+    if init.backbone.as_ref().map(GrootBackboneSpec::digest)
+        != spec.backbone.as_ref().map(GrootBackboneSpec::digest)
+    {
+        let name = |b: &Option<GrootBackboneSpec>| {
+            b.as_ref().map_or("the VL stand-in".to_string(), |b| {
+                format!(
+                    "GR00T's backbone in {} ({})",
+                    b.checkpoint.display(),
+                    b.digest()
+                )
+            })
+        };
+        return Err(TrainError::Config(format!(
+            "--init {}: its policy read ψ from {}, this run's from {} ([policy] backbone must match)",
+            path.display(),
+            name(&init.backbone),
+            name(&spec.backbone)
+        )));
+    }
     if !same_vl || init.observation != spec.observation {
         return Err(TrainError::Config(format!(
             "--init {}: its policy saw {} through the VL stand-in {:?}, this run gives {} through {:?} ([policy] vl and observation must match; only vl.max_words may grow, and vl.word_position_dim be added to a policy without one)",

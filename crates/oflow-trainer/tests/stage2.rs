@@ -224,6 +224,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             observation: Default::default(),
             object_place_dim: 0,
             foresight_history: 1,
+            backbone: None,
         },
         train: PolicyTrainSettings {
             steps,

@@ -16,9 +16,9 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, Int, Tensor, TensorData};
 
 use crate::VlError;
 use crate::qwen3::{Qwen3Config, Qwen3Model, load_qwen3};
@@ -132,14 +132,25 @@ impl EagleConfig {
 
     /// A backbone with untrained parameters (load weights with [`load_eagle`]).
     pub fn init(&self, device: &Device) -> EagleBackbone {
+        self.assemble(self.vision.init(device), self.text.init(device), device)
+    }
+
+    /// The backbone around a tower and a decoder that exist already, with untrained
+    /// connector and projection (loading builds each big part once, never a second copy).
+    fn assemble(
+        &self,
+        vision_model: SiglipVisionTransformer,
+        language_model: Qwen3Model,
+        device: &Device,
+    ) -> EagleBackbone {
         EagleBackbone {
-            vision_model: self.vision.init(device),
+            vision_model,
             connector: Connector {
                 mlp1: vec![
                     LinearConfig::new(self.vision.hidden_size, self.text.hidden_size).init(device),
                 ],
             },
-            language_model: self.text.init(device),
+            language_model,
             projection: self.project_to_dim.map(|width| Projection {
                 eagle_linear: LinearConfig::new(self.text.hidden_size, width).init(device),
             }),
@@ -176,8 +187,38 @@ pub struct EagleBackbone {
     image_token_index: i64,
 }
 
+/// Casts every float parameter of a module to one dtype.
+struct CastParameters(DType);
+
+impl ModuleMapper for CastParameters {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let dtype = self.0;
+        param.map(|t| t.cast(dtype))
+    }
+}
+
 impl EagleBackbone {
-    /// `backbone_features` of a tokenized prompt and its images.
+    /// The backbone with every parameter cast to `dtype` (`DType::BF16` for bf16 compute,
+    /// where the backend has it). Norms and attention softmaxes still run in f32 inside, as
+    /// transformers does in bf16.
+    pub fn to_dtype(self, dtype: DType) -> Self {
+        let mut cast = CastParameters(dtype);
+        Self {
+            vision_model: self.vision_model.map(&mut cast),
+            connector: self.connector.map(&mut cast),
+            language_model: self.language_model.map(&mut cast),
+            projection: self.projection.map(|p| p.map(&mut cast)),
+            image_token_index: self.image_token_index,
+        }
+    }
+
+    /// The dtype the backbone computes in (its parameters').
+    pub fn dtype(&self) -> DType {
+        self.language_model.norm.weight.val().dtype()
+    }
+
+    /// `backbone_features` of a tokenized prompt and its images, in [`Self::dtype`] (pixel
+    /// values are cast to it).
     ///
     /// # Shapes
     /// - `pixel_values`: `[N, 3, S, S]`, normalized, every image of the batch in prompt order
@@ -191,6 +232,7 @@ impl EagleBackbone {
     ) -> Result<Tensor<3>, VlError> {
         let [b, t] = input_ids.dims();
         let images = pixel_values.dims()[0];
+        let pixel_values = pixel_values.cast(self.dtype());
         let vit = self.vision_model.forward(pixel_values)?;
         let [_, per_image, _] = vit.dims();
         let vit = self.connector.mlp1[0].forward(vit);
@@ -263,9 +305,7 @@ pub fn load_eagle(
         &format!("{prefix}eagle_model.language_model.model."),
         device,
     )?;
-    let mut backbone = config.init(device);
-    backbone.vision_model = vision_model;
-    backbone.language_model = language_model;
+    let mut backbone = config.assemble(vision_model, language_model, device);
     load_from_files(
         &mut backbone.connector,
         weights,

@@ -27,8 +27,11 @@
 //! - [`processor`], Eagle's processor as LeRobot's GR00T pipeline runs it: the chat prompt
 //!   with its image placeholders, left-padded token ids and normalized pixel values.
 //!
-//! All are frozen: nothing here has trainable parameters. What it does not do yet: cache
-//! tokens per dataset (callers do); policies do not use the Eagle backbone yet.
+//! - [`groot`], the backbone as a policy reads it: camera images and instructions in, ψ out,
+//!   from two folders pinned by the SHA-256 of every file the features depend on.
+//!
+//! All are frozen: nothing here has trainable parameters. What it does not do: cache tokens
+//! per dataset (callers do).
 //!
 //! # Example
 //!
@@ -48,6 +51,7 @@
 //! ```
 
 pub mod eagle;
+pub mod groot;
 mod precomputed;
 pub mod processor;
 pub mod qwen3;
@@ -57,6 +61,7 @@ pub mod tokenizer;
 pub mod weights;
 
 pub use eagle::{EagleBackbone, EagleConfig, load_eagle, load_groot_backbone};
+pub use groot::{GrootBackbone, GrootBackboneSpec, RgbImage};
 pub use precomputed::Precomputed;
 pub use processor::{EagleInputs, EagleProcessor};
 pub use qwen3::{Qwen3Config, Qwen3Model, load_qwen3};

@@ -2,7 +2,8 @@
 //!
 //! File layout (safetensors): `vl_tokens` `[N, T, V]` f32 and `vl_mask` `[N, T]` u8
 //! (1 = real token); optional `__metadata__` is kept for the caller (which backbone, which
-//! layer). Rows are addressed by the dataset's global frame index.
+//! layer). Rows are addressed by the dataset's global frame index. [`Precomputed::new`] and
+//! [`Precomputed::save`] write the same layout (how the trainer caches GR00T's features).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -72,6 +73,64 @@ impl Precomputed {
             mask: mask.data().iter().map(|m| *m != 0).collect(),
             metadata: header.metadata().clone().unwrap_or_default(),
         })
+    }
+
+    /// Tokens held in memory, to be written to `path` by [`Self::save`]: `tokens` is
+    /// `[N, T, V]` row-major, `mask` `[N, T]`.
+    pub fn new(
+        path: &Path,
+        shape: [usize; 3],
+        tokens: Vec<f32>,
+        mask: Vec<bool>,
+        metadata: HashMap<String, String>,
+    ) -> Result<Self, VlError> {
+        let [n, t, v] = shape;
+        if tokens.len() != n * t * v || mask.len() != n * t {
+            return Err(VlError::Shape(format!(
+                "{}: {} token values and {} mask values for shape [{n}, {t}, {v}]",
+                path.display(),
+                tokens.len(),
+                mask.len()
+            )));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            shape,
+            tokens,
+            mask,
+            metadata,
+        })
+    }
+
+    /// Write the file (atomically: a reader finds the old file or the whole new one).
+    pub fn save(&self) -> Result<(), VlError> {
+        let [n, t, v] = self.shape;
+        let tokens: Vec<u8> = self.tokens.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let mask: Vec<u8> = self.mask.iter().map(|&m| m as u8).collect();
+        let err = |message: String| VlError::File {
+            path: self.path.clone(),
+            message,
+        };
+        let views = [
+            (
+                "vl_tokens",
+                safetensors::tensor::TensorView::new(Dtype::F32, vec![n, t, v], &tokens)
+                    .map_err(|e| err(e.to_string()))?,
+            ),
+            (
+                "vl_mask",
+                safetensors::tensor::TensorView::new(Dtype::U8, vec![n, t], &mask)
+                    .map_err(|e| err(e.to_string()))?,
+            ),
+        ];
+        let bytes = safetensors::serialize(views, Some(self.metadata.clone()))
+            .map_err(|e| err(e.to_string()))?;
+        oflow_core::artifact::write_atomic(&self.path, &bytes).map_err(|e| err(e.to_string()))
+    }
+
+    /// The file it was read from or is written to.
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     /// `[N, T, V]`.
@@ -149,6 +208,33 @@ mod tests {
         let err = vl.batch(&[3], &Device::flex()).unwrap_err().to_string();
         assert!(
             err.contains("frame 3") && err.contains("psi.safetensors"),
+            "{err}"
+        );
+
+        // What `new` + `save` write, `open` reads back.
+        let copy = dir.path().join("copy.safetensors");
+        let mask = vec![true, true, true, false, true, true];
+        let values: Vec<f32> = (0..24).map(|i| i as f32).collect();
+        let written = Precomputed::new(
+            &copy,
+            [3, 2, 4],
+            values.clone(),
+            mask.clone(),
+            HashMap::from([("k".to_string(), "v".to_string())]),
+        )
+        .unwrap();
+        written.save().unwrap();
+        let back = Precomputed::open(&copy).unwrap();
+        assert_eq!(
+            (back.shape(), &back.tokens, &back.mask),
+            ([3, 2, 4], &values, &mask)
+        );
+        assert_eq!(back.metadata()["k"], "v");
+        let err = Precomputed::new(&copy, [3, 2, 5], values, mask, HashMap::new())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("copy.safetensors") && err.contains("[3, 2, 5]"),
             "{err}"
         );
 

@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::tensor::activation::{silu, softmax};
-use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, DType, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::VlError;
@@ -258,9 +258,12 @@ impl RmsNorm {
     /// # Shapes
     /// - `x`: `[..., width]` → the same
     fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        // As transformers: normalize in f32, cast back to the input's dtype, then the weight.
+        let dtype = x.dtype();
+        let x = x.cast(DType::F32);
         let variance = (x.clone() * x.clone()).mean_dim(D - 1);
         let scale = (variance + self.eps).sqrt().recip();
-        x * scale * self.weight.val().unsqueeze::<D>()
+        (x * scale).cast(dtype) * self.weight.val().unsqueeze::<D>()
     }
 }
 
@@ -309,8 +312,13 @@ impl SelfAttention {
         };
         let (k, v) = (repeat(k), repeat(v));
         let scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (hd as f64).sqrt());
-        let scores = scores.mask_fill(mask.clone().expand([b, h, t, t]), f32::MIN);
+        // The softmax in f32 (transformers' eager attention upcasts it), back in v's dtype.
+        let dtype = v.dtype();
+        let scores = scores
+            .cast(DType::F32)
+            .mask_fill(mask.clone().expand([b, h, t, t]), f32::MIN);
         let mixed = softmax(scores, 3)
+            .cast(dtype)
             .matmul(v)
             .swap_dims(1, 2)
             .reshape([b, t, h * hd]);
@@ -384,6 +392,8 @@ impl Qwen3Model {
         }
         let device = embeddings.device();
         let (cos, sin) = self.rotary(t, &device);
+        // Computed in f32, applied in the hidden state's dtype (transformers' `cos.to(x.dtype)`).
+        let (cos, sin) = (cos.cast(embeddings.dtype()), sin.cast(embeddings.dtype()));
         // Key j is hidden from query i when it lies ahead of it or is padding.
         let ahead = Tensor::<2, Bool>::tril_mask([t, t], 0, &device).unsqueeze::<4>();
         let padding = attention_mask

@@ -21,7 +21,7 @@ use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::softmax;
-use burn::tensor::{Device, Int, Tensor};
+use burn::tensor::{DType, Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::VlError;
@@ -254,7 +254,10 @@ impl SelfAttention {
         let k = split(self.k_proj.forward(x.clone()));
         let v = split(self.v_proj.forward(x));
         let scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (hd as f64).sqrt());
-        let mixed = softmax(scores, 3)
+        // The softmax in f32 (transformers' eager attention upcasts it), back in v's dtype.
+        let dtype = v.dtype();
+        let mixed = softmax(scores.cast(DType::F32), 3)
+            .cast(dtype)
             .matmul(v)
             .swap_dims(1, 2)
             .reshape([b, t, d]);

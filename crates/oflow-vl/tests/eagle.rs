@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, Int, Tensor, TensorData};
 use oflow_vl::{EagleConfig, load_eagle};
 use safetensors::SafeTensors;
 
@@ -75,6 +75,44 @@ fn backbone_features_equal_the_reference_on_real_tokens() {
         eprintln!("eagle {weights}: max |oflow - reference| on real tokens = {diff:.2e}");
         assert!(diff <= 1e-4, "{weights}: {diff}");
     }
+}
+
+/// bf16 compute (parameters cast, norms and softmaxes in f32 inside) stays within bf16's
+/// precision of the f32 reference: 8 bits of mantissa over a dozen layers, so 5 % of the
+/// features' range.
+#[test]
+fn backbone_features_computed_in_bf16_stay_near_the_f32_reference() {
+    let device = Device::flex();
+    let config = config();
+    let io = fixtures().join("io.safetensors");
+    let pixels = floats::<4>(&io, "pixel_values", &device);
+    let ids = ints(&io, "input_ids", &device);
+    let mask = ints(&io, "attention_mask", &device);
+    let keep = mask.clone().float().unsqueeze_dim::<3>(2);
+    let backbone = load_eagle(
+        &config,
+        &[fixtures().join("model-bf16.safetensors")],
+        "backbone.",
+        &device,
+    )
+    .unwrap()
+    .to_dtype(DType::BF16);
+    assert_eq!(backbone.dtype(), DType::BF16);
+    let got = backbone.features(pixels, ids, mask).unwrap();
+    assert_eq!(got.dtype(), DType::BF16);
+    let want = floats::<3>(&io, "backbone_features_bf16_weights", &device);
+    let range: f32 = (want.clone() * keep.clone()).abs().max().into_scalar();
+    let diff: f32 = ((got.cast(DType::F32) - want) * keep)
+        .abs()
+        .max()
+        .into_scalar();
+    eprintln!(
+        "eagle in bf16: max |oflow - f32 reference| on real tokens = {diff:.2e} (range {range:.2})"
+    );
+    assert!(
+        diff.is_finite() && diff <= 0.05 * range,
+        "{diff} against a range of {range}"
+    );
 }
 
 #[test]

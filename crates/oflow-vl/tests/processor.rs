@@ -160,7 +160,7 @@ fn backbone_features_equal_lerobots_eagle_model() {
         let (want, shape) = f32s(&root.join("expected.safetensors"), "backbone_features");
         assert_eq!(got.dims().to_vec(), shape);
         let d = shape[2];
-        let got: Vec<f32> = got.into_data().to_vec().unwrap();
+        let got: Vec<f32> = got.into_data().try_to_vec().unwrap();
         let mut diff = 0.0f32;
         for (row, &real) in batch.attention_mask.iter().enumerate() {
             if real == 1 {
@@ -213,5 +213,110 @@ fn a_processor_config_naming_an_unknown_image_token_is_refused() {
     assert!(
         e.contains("processor_config.json") && e.contains("<NOPE>"),
         "{e}"
+    );
+}
+
+/// The policy's entry point, `GrootBackbone::encode` (images and instructions in), gives
+/// LeRobot's `backbone_features` for the fixture's batch: two cameras with the first
+/// instruction, one with the second.
+#[test]
+fn a_policys_backbone_encodes_images_and_instructions_as_lerobot() {
+    let device = Device::flex();
+    let root = set(28);
+    let spec = oflow_vl::GrootBackboneSpec::of(&root.join("groot"), &root.join("eagle")).unwrap();
+    assert!(
+        spec.files
+            .contains_key("checkpoint/model.safetensors.index.json")
+    );
+    assert!(
+        spec.files
+            .contains_key("checkpoint/model-00002-of-00002.safetensors")
+    );
+    assert!(spec.files.contains_key("eagle/vocab.json"));
+    let backbone = oflow_vl::GrootBackbone::load(&spec, &device).unwrap();
+    assert_eq!(backbone.width(), 20);
+    let cameras: Vec<_> = (0..3).map(|i| camera(&root, i)).collect();
+    let view = |i: usize| oflow_vl::RgbImage {
+        rgb: &cameras[i].rgb,
+        height: cameras[i].height,
+        width: cameras[i].width,
+    };
+    let first = [view(0), view(1)];
+    let second = [view(2)];
+    let out = backbone
+        .encode(
+            &[
+                (&first[..], INSTRUCTIONS[0]),
+                (&second[..], INSTRUCTIONS[1]),
+            ],
+            &device,
+        )
+        .unwrap();
+    let (want, shape) = f32s(&root.join("expected.safetensors"), "backbone_features");
+    let (mask, _) = i64s(&root.join("expected.safetensors"), "attention_mask");
+    assert_eq!(out.tokens.dims().to_vec(), shape);
+    let got_mask: Vec<bool> = out.mask.into_data().try_to_vec().unwrap();
+    assert_eq!(got_mask, mask.iter().map(|m| *m == 1).collect::<Vec<_>>());
+    let got: Vec<f32> = out.tokens.into_data().try_to_vec().unwrap();
+    let d = shape[2];
+    let mut diff = 0.0f32;
+    for (row, &real) in mask.iter().enumerate() {
+        if real == 1 {
+            for k in 0..d {
+                diff = diff.max((got[row * d + k] - want[row * d + k]).abs());
+            }
+        }
+    }
+    assert!(diff <= 1e-4, "{diff}");
+    assert_eq!(
+        backbone.prompt_len(INSTRUCTIONS[0], 2).unwrap(),
+        i64s(&root.join("expected.safetensors"), "single_input_ids").1[1]
+    );
+}
+
+/// A backbone folder whose files differ from the recorded ones is refused by file, with
+/// both hashes; a shard the record lacks, or one that went missing, too.
+#[test]
+fn a_backbone_whose_files_changed_is_refused_by_file() {
+    let root = set(28);
+    let tmp = tempfile::tempdir().unwrap();
+    let (groot, eagle) = (tmp.path().join("groot"), tmp.path().join("eagle"));
+    for (from, to) in [(root.join("groot"), &groot), (root.join("eagle"), &eagle)] {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
+    }
+    let spec = oflow_vl::GrootBackboneSpec::of(&groot, &eagle).unwrap();
+    spec.verify().unwrap();
+    let shard = groot.join("model-00002-of-00002.safetensors");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&shard, &bytes).unwrap();
+    let err = oflow_vl::GrootBackbone::load(&spec, &Device::flex())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("model-00002-of-00002.safetensors")
+            && err.contains(&spec.files["checkpoint/model-00002-of-00002.safetensors"]),
+        "{err}"
+    );
+    bytes[last] ^= 1;
+    std::fs::write(&shard, &bytes).unwrap();
+    spec.verify().unwrap();
+    let mut fewer = spec.clone();
+    fewer.files.remove("eagle/merges.txt");
+    let err = fewer.verify().unwrap_err().to_string();
+    assert!(
+        err.contains("merges.txt") && err.contains("not among"),
+        "{err}"
+    );
+    std::fs::remove_file(eagle.join("merges.txt")).unwrap();
+    let err = spec.verify().unwrap_err().to_string();
+    assert!(
+        err.contains("merges.txt") && err.contains("missing"),
+        "{err}"
     );
 }

@@ -8,9 +8,9 @@
 //! The table is kept beside the latent cache as `backbone-KEY.safetensors` in
 //! [`oflow_vl::Precomputed`]'s layout (rows by global frame index), `KEY` naming the backbone's
 //! files, the dataset and the camera, so a second run or a resume reads it instead of
-//! recomputing (about 15 s a frame on a CPU). It is held in memory while training: frames × T
-//! × width f32, about 2.4 MB a frame at N1.5's sizes (some 300 tokens of 2048). What it does
-//! not do: read more than the latent cache's camera.
+//! recomputing (about 10 s a frame on one CPU core). It is held in memory while training:
+//! frames × T × width f32, about 2.4 MB a frame at N1.5's sizes (some 300 tokens of 2048).
+//! What it does not do: read more than the latent cache's camera.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -7,8 +7,10 @@
 //! `cargo test` runs a short pass of a fixed number of cases per harness (the same cases on
 //! every machine); `cargo xtask fuzz --minutes N` runs every harness for N minutes, side by side
 //! (`OFLOW_FUZZ_SECONDS`) and prints the case counts. The largest-allocation figure printed is
-//! the whole test binary's so far (harnesses run side by side). This is random
-//! mutation, not coverage-guided fuzzing (that needs a nightly toolchain).
+//! the whole test binary's so far (harnesses run side by side). `OFLOW_FUZZ_SHARD=K` starts a
+//! harness on another random stream, so that processes run side by side (one per core) try
+//! different cases; the short pass is shard 0. This is random mutation, not coverage-guided
+//! fuzzing (that needs a nightly toolchain).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::{Path, PathBuf};
@@ -180,6 +182,42 @@ fn long_run() -> Option<Duration> {
         .map(Duration::from_secs_f64)
 }
 
+/// Which random stream a harness draws its cases from (`OFLOW_FUZZ_SHARD`, default 0).
+fn shard() -> u64 {
+    std::env::var("OFLOW_FUZZ_SHARD")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0)
+}
+
+/// A folder for the files a harness writes per case: in memory (`/dev/shm`) where the machine
+/// has it, since on ext4 rewriting a file truncates and flushes it on close, which took half
+/// of a `lerobot` case.
+fn scratch_dir() -> tempfile::TempDir {
+    let shm = Path::new("/dev/shm");
+    if shm.is_dir()
+        && let Ok(dir) = tempfile::tempdir_in(shm)
+    {
+        return dir;
+    }
+    tempfile::tempdir().unwrap()
+}
+
+/// Keep the panics that oflow catches at a dependency's boundary (`VideoReader`, the parquet
+/// reader's guard) out of the log; other panics still print. With `RUST_BACKTRACE=1` printing
+/// each one's backtrace was a tenth of a case.
+fn quiet_panics_from(dependency: &'static str) {
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !info
+            .location()
+            .is_some_and(|l| l.file().contains(dependency))
+        {
+            default_hook(info);
+        }
+    }));
+}
+
 /// Run the regression cases of `name`, then mutated `seeds`: `short_cases` of them, or for
 /// the long run's time.
 fn fuzz(
@@ -225,7 +263,9 @@ fn fuzz(
             replayed += 1;
         }
     }
-    let mut rng = Rng(0x9e37_79b9_7f4a_7c15 ^ name.len() as u64);
+    let mut rng = Rng(0x9e37_79b9_7f4a_7c15
+        ^ name.len() as u64
+        ^ shard().wrapping_mul(0xd1b5_4a32_d192_ed03));
     let started = Instant::now();
     let mut cases = 0u64;
     let budget = long_run();
@@ -239,7 +279,8 @@ fn fuzz(
         cases += 1;
     }
     eprintln!(
-        "fuzz {name}: {cases} cases in {:.1} s ({replayed} regression cases), largest allocation {} KiB",
+        "fuzz {name} (shard {}): {cases} cases in {:.1} s ({replayed} regression cases), largest allocation {} KiB",
+        shard(),
         started.elapsed().as_secs_f64(),
         LARGEST.load(Ordering::Relaxed) >> 10
     );
@@ -291,7 +332,7 @@ fn safetensors_headers_and_policy_metadata() {
 #[test]
 fn lerobot_metadata_and_parquet() {
     let good = fixtures().join("lerobot/v2.1");
-    let dir = tempfile::tempdir().unwrap();
+    let dir = scratch_dir();
     let root = dir.path().join("ds");
     oflow_tests::copy_tree(&good, &root);
     let files = [
@@ -305,12 +346,16 @@ fn lerobot_metadata_and_parquet() {
         .iter()
         .map(|f| std::fs::read(root.join(f)).unwrap())
         .collect();
-    // An input is one byte naming the file, then that file's mutated contents.
+    // An input is one byte naming the file, then that file's mutated contents. The reader
+    // never reads episodes_stats.jsonl, so no seed mutates it (it keeps its byte, for the
+    // committed cases).
     let seeds: Vec<Vec<u8>> = originals
         .iter()
         .enumerate()
+        .filter(|(i, _)| files[*i] != "meta/episodes_stats.jsonl")
         .map(|(i, bytes)| [&[i as u8][..], bytes].concat())
         .collect();
+    quiet_panics_from("parquet");
     fn mutate(seed: &[u8], rng: &mut Rng) -> Vec<u8> {
         let body = if seed[0] < 4 {
             mutate_text(&seed[1..], rng)
@@ -345,16 +390,11 @@ fn mp4_demuxer_and_av1_decoder() {
     .iter()
     .map(|f| std::fs::read(lerobot.join(f)).unwrap())
     .collect();
-    let dir = tempfile::tempdir().unwrap();
+    let dir = scratch_dir();
     let path = dir.path().join("fuzz.mp4");
     // re_mp4 0.5.1 panics on some corrupt sample tables; VideoReader catches those at its
-    // boundary. Keep them out of the log (other panics still print).
-    let default_hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(move |info| {
-        if !info.location().is_some_and(|l| l.file().contains("re_mp4")) {
-            default_hook(info);
-        }
-    }));
+    // boundary.
+    quiet_panics_from("re_mp4");
     fuzz("mp4", 20_000, &seeds, mutate_bytes, |input| {
         std::fs::write(&path, input).unwrap();
         if let Ok(mut reader) = oflow_data::video::VideoReader::open(&path) {

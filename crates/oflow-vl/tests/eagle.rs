@@ -51,15 +51,24 @@ fn config() -> EagleConfig {
     .unwrap()
 }
 
+/// The fixture's inputs, and the real-token mask `[B, T, 1]` that parity is measured over.
+fn reference_inputs(
+    io: &Path,
+    device: &Device,
+) -> (Tensor<4>, Tensor<2, Int>, Tensor<2, Int>, Tensor<3>) {
+    let pixels = floats::<4>(io, "pixel_values", device);
+    let ids = ints(io, "input_ids", device);
+    let mask = ints(io, "attention_mask", device);
+    let keep = mask.clone().float().unsqueeze_dim::<3>(2);
+    (pixels, ids, mask, keep)
+}
+
 #[test]
 fn backbone_features_equal_the_reference_on_real_tokens() {
     let device = Device::flex();
     let config = config();
     let io = fixtures().join("io.safetensors");
-    let pixels = floats::<4>(&io, "pixel_values", &device);
-    let ids = ints(&io, "input_ids", &device);
-    let mask = ints(&io, "attention_mask", &device);
-    let keep = mask.clone().float().unsqueeze_dim::<3>(2);
+    let (pixels, ids, mask, keep) = reference_inputs(&io, &device);
     for (weights, expected) in [
         ("model.safetensors", "backbone_features"),
         ("model-bf16.safetensors", "backbone_features_bf16_weights"),
@@ -85,10 +94,7 @@ fn backbone_features_computed_in_bf16_stay_near_the_f32_reference() {
     let device = Device::flex();
     let config = config();
     let io = fixtures().join("io.safetensors");
-    let pixels = floats::<4>(&io, "pixel_values", &device);
-    let ids = ints(&io, "input_ids", &device);
-    let mask = ints(&io, "attention_mask", &device);
-    let keep = mask.clone().float().unsqueeze_dim::<3>(2);
+    let (pixels, ids, mask, keep) = reference_inputs(&io, &device);
     let backbone = load_eagle(
         &config,
         &[fixtures().join("model-bf16.safetensors")],

@@ -182,6 +182,41 @@ fn declared_shapes_that_disagree_with_the_data_are_refused() {
     assert!(err.contains("episode_000001.parquet"), "{err}");
 }
 
+/// The fuzz case in which a 5 KB episode file's page header claims about 2 GB uncompressed
+/// (`fixtures/fuzz/lerobot/parquet-page-size-2gb`: one byte naming the file, then its bytes) is
+/// refused, naming the column and the page, before the parquet crate reserves that much (the
+/// mutation broke another column's page header too, which the check meets first); the fuzz
+/// harness's allocator checks that nothing large is reserved.
+#[test]
+fn a_page_header_claiming_2_gb_is_refused_before_it_is_reserved() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("v2.1");
+    let src = fixtures().join("v2.1");
+    for entry in ["meta/info.json", "meta/tasks.jsonl", "meta/episodes.jsonl"] {
+        let to = root.join(entry);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(src.join(entry), &to).unwrap();
+    }
+    let case = std::fs::read(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("fixtures/fuzz/lerobot/parquet-page-size-2gb"),
+    )
+    .unwrap();
+    assert_eq!(case[0], 4, "the case names episode_000000.parquet");
+    let file = root.join("data/chunk-000/episode_000000.parquet");
+    std::fs::create_dir_all(file.parent().unwrap()).unwrap();
+    std::fs::write(&file, &case[1..]).unwrap();
+    let dataset = LeRobotDataset::open(&root).unwrap();
+    let err = dataset.read_episode(0).unwrap_err().to_string();
+    assert!(
+        err.contains("episode_000000.parquet")
+            && err.contains("episode 0")
+            && err.contains("of row group 0: the page")
+            && err.contains("the file is corrupt"),
+        "{err}"
+    );
+}
+
 /// The video variants (`fixtures/lerobot/make_video_fixtures.py`): AV1 in MP4 as LeRobot
 /// writes it, against PyAV's decode of the same files.
 mod video {

@@ -11,6 +11,11 @@
 //! the Python stack writes them. Columns are selected by root index, since LeRobot's column
 //! names contain dots. Episodes are read one at a time, so a dataset larger than memory is fine.
 //!
+//! Corrupt files give errors that name the file, never panics or runaway allocations: panics
+//! inside the parquet, MP4 and AV1 crates are caught at this crate's boundary, an MP4's box
+//! tree is checked before it is parsed, and a parquet column's page headers are checked
+//! against the file before the parquet crate reserves the sizes they claim.
+//!
 //! This crate knows nothing about simulators, models or training loops.
 //!
 //! # On-disk layout (v2.1, as written here)
@@ -61,6 +66,7 @@ mod error;
 mod identity;
 mod image;
 mod info;
+mod page_check;
 mod reader;
 mod stats;
 pub mod video;

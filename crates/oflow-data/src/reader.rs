@@ -15,6 +15,7 @@ use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection
 use crate::error::{DataError, Location};
 use crate::image::{RgbImage, decode_png};
 use crate::info::{FeatureInfo, InfoJson, format_template};
+use crate::page_check::check_page_sizes;
 use crate::video::VideoReader;
 
 /// LeRobot's default `tolerance_s`: a parquet timestamp must have a video frame closer than
@@ -363,6 +364,17 @@ fn read_columns_unguarded(
         })?;
         indices.push(i);
     }
+    // parquet reserves what a page header claims before it can tell the header is corrupt.
+    let file = File::open(path).map_err(DataError::io(path))?;
+    let file_len = file.metadata().map_err(DataError::io(path))?.len();
+    let leaves = builder.parquet_schema();
+    check_page_sizes(&file, file_len, builder.metadata(), |leaf| {
+        leaf < leaves.num_columns() && indices.contains(&leaves.get_column_root_idx(leaf))
+    })
+    .map_err(|message| DataError::Parquet {
+        at: at(path, episode, None),
+        message,
+    })?;
     let mask = ProjectionMask::roots(builder.parquet_schema(), indices.iter().copied());
     let mut builder = builder.with_projection(mask).with_batch_size(4096);
     if let Some((skip, take)) = rows {

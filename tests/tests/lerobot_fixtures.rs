@@ -2,7 +2,7 @@
 //! read back with the right counts and values, and corrupt copies fail with errors that name
 //! the file, episode and column.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use oflow_data::{LeRobotDataset, Version};
 use serde_json::Value;
@@ -148,22 +148,30 @@ fn corrupt_fixtures_fail_naming_file_episode_and_column() {
     assert!(err.contains("meta/info.json"), "{err}");
 }
 
+/// Copy `entries` of the Python-written v2.1 fixture into `root`.
+fn copy_v21(root: &Path, entries: &[&str]) {
+    let src = fixtures().join("v2.1");
+    for entry in entries {
+        let to = root.join(entry);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(src.join(entry), &to).unwrap();
+    }
+}
+
 #[test]
 fn declared_shapes_that_disagree_with_the_data_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("v2.1");
     // Copy the Python-written fixture, then declare a 7-d state in info.json.
-    let src = fixtures().join("v2.1");
-    for entry in [
-        "meta/info.json",
-        "meta/tasks.jsonl",
-        "meta/episodes.jsonl",
-        "data/chunk-000/episode_000000.parquet",
-    ] {
-        let to = root.join(entry);
-        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
-        std::fs::copy(src.join(entry), &to).unwrap();
-    }
+    copy_v21(
+        &root,
+        &[
+            "meta/info.json",
+            "meta/tasks.jsonl",
+            "meta/episodes.jsonl",
+            "data/chunk-000/episode_000000.parquet",
+        ],
+    );
     let info_path = root.join("meta/info.json");
     let mut info: Value =
         serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
@@ -191,12 +199,10 @@ fn declared_shapes_that_disagree_with_the_data_are_refused() {
 fn a_page_header_claiming_2_gb_is_refused_before_it_is_reserved() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("v2.1");
-    let src = fixtures().join("v2.1");
-    for entry in ["meta/info.json", "meta/tasks.jsonl", "meta/episodes.jsonl"] {
-        let to = root.join(entry);
-        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
-        std::fs::copy(src.join(entry), &to).unwrap();
-    }
+    copy_v21(
+        &root,
+        &["meta/info.json", "meta/tasks.jsonl", "meta/episodes.jsonl"],
+    );
     let case = std::fs::read(
         PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("fixtures/fuzz/lerobot/parquet-page-size-2gb"),

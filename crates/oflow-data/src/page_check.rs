@@ -241,7 +241,11 @@ fn skip_value<R: Read>(r: &mut Counted<R>, kind: u8, depth: usize) -> Result<(),
                 15 => r.varint()?,
                 n => u64::from(n),
             };
-            skip_elements(r, head & 0x0f, n, depth)
+            // Every element takes at least one byte, so a huge count ends at the chunk's end.
+            for _ in 0..n {
+                skip_element(r, head & 0x0f, depth)?;
+            }
+            Ok(())
         }
         MAP => {
             let n = r.varint()?;
@@ -270,19 +274,6 @@ fn skip_value<R: Read>(r: &mut Counted<R>, kind: u8, depth: usize) -> Result<(),
     }
 }
 
-/// Every element takes at least one byte, so a huge count ends at the chunk's end.
-fn skip_elements<R: Read>(
-    r: &mut Counted<R>,
-    kind: u8,
-    n: u64,
-    depth: usize,
-) -> Result<(), String> {
-    for _ in 0..n {
-        skip_element(r, kind, depth)?;
-    }
-    Ok(())
-}
-
 /// In a collection a boolean is a byte of its own, unlike in a field header.
 fn skip_element<R: Read>(r: &mut Counted<R>, kind: u8, depth: usize) -> Result<(), String> {
     match kind {
@@ -295,22 +286,21 @@ fn skip_element<R: Read>(r: &mut Counted<R>, kind: u8, depth: usize) -> Result<(
 mod tests {
     use super::*;
 
+    /// An i32 in the compact protocol: zig-zag, then a varint.
+    fn zigzag(v: i32) -> Vec<u8> {
+        let mut z = ((v << 1) ^ (v >> 31)) as u32;
+        let mut out = Vec::new();
+        while z >= 0x80 {
+            out.push((z as u8 & 0x7f) | 0x80);
+            z >>= 7;
+        }
+        out.push(z as u8);
+        out
+    }
+
     /// A compact-protocol `PageHeader`: type DATA_PAGE, the two sizes, a crc, and a nested
     /// `DataPageHeader` with a statistics struct holding a binary and a list.
     fn header(uncompressed: i32, compressed: i32) -> Vec<u8> {
-        fn zigzag(v: i32) -> Vec<u8> {
-            let mut z = ((v << 1) ^ (v >> 31)) as u32;
-            let mut out = Vec::new();
-            loop {
-                let b = (z & 0x7f) as u8;
-                z >>= 7;
-                if z == 0 {
-                    out.push(b);
-                    return out;
-                }
-                out.push(b | 0x80);
-            }
-        }
         let mut h = vec![0x15];
         h.extend(zigzag(0));
         h.push(0x15);
@@ -405,12 +395,7 @@ mod tests {
         let mut out = bytes[..after_type].to_vec();
         for v in [uncompressed, compressed] {
             out.push(0x15);
-            let mut z = ((v << 1) ^ (v >> 31)) as u32;
-            while z >= 0x80 {
-                out.push((z as u8 & 0x7f) | 0x80);
-                z >>= 7;
-            }
-            out.push(z as u8);
+            out.extend(zigzag(v));
         }
         out.extend_from_slice(&bytes[after_compressed..]);
         out

@@ -354,8 +354,10 @@ fn read_columns_unguarded(
     rows: Option<(usize, usize)>,
 ) -> Result<Vec<(String, Vec<ArrayRef>)>, DataError> {
     let file = File::open(path).map_err(DataError::io(path))?;
+    let file_len = file.metadata().map_err(DataError::io(path))?.len();
     let builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(parquet_err(path, episode))?;
+        ParquetRecordBatchReaderBuilder::try_new(file.try_clone().map_err(DataError::io(path))?)
+            .map_err(parquet_err(path, episode))?;
     let schema = builder.schema().clone();
     let mut indices = Vec::with_capacity(columns.len());
     for c in columns {
@@ -365,8 +367,6 @@ fn read_columns_unguarded(
         indices.push(i);
     }
     // parquet reserves what a page header claims before it can tell the header is corrupt.
-    let file = File::open(path).map_err(DataError::io(path))?;
-    let file_len = file.metadata().map_err(DataError::io(path))?.len();
     let leaves = builder.parquet_schema();
     check_page_sizes(&file, file_len, builder.metadata(), |leaf| {
         leaf < leaves.num_columns() && indices.contains(&leaves.get_column_root_idx(leaf))

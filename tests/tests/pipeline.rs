@@ -724,6 +724,27 @@ fn trainers_killed_at_any_point_resume_to_the_uninterrupted_bytes() {
     );
     same_tree(&foresight_run, &first.join("foresight"));
     same_tree(&policy_run, &first.join("policy"));
+    // A kill after the last checkpoint but before the plot and timing were written: resuming
+    // the finished run trains nothing, redraws the same plot and says the timing was lost.
+    let plot = std::fs::read(policy_run.join("loss.png")).unwrap();
+    let timing = std::fs::read(policy_run.join("timing.json")).unwrap();
+    for lost in ["loss.png", "timing.json"] {
+        std::fs::remove_file(policy_run.join(lost)).unwrap();
+    }
+    ok(&[&stage2_args[..], &["--resume"]].concat());
+    assert_eq!(std::fs::read(policy_run.join("loss.png")).unwrap(), plot);
+    let redone = std::fs::read_to_string(policy_run.join("timing.json")).unwrap();
+    assert!(
+        redone.contains("killed after its last checkpoint"),
+        "{redone}"
+    );
+    // With its timing in place, a resumed finished run leaves it alone.
+    std::fs::write(policy_run.join("timing.json"), &timing).unwrap();
+    ok(&[&stage2_args[..], &["--resume"]].concat());
+    assert_eq!(
+        std::fs::read(policy_run.join("timing.json")).unwrap(),
+        timing
+    );
 }
 
 /// Copy the files of folder `from` into a new folder `to`.

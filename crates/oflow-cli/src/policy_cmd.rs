@@ -435,39 +435,54 @@ pub fn train(args: TrainPolicyArgs) -> Result<()> {
         },
     )?;
     bar.finish_and_clear();
-    if summary.steps_run == 0 {
-        // A finished run resumed: its checkpoint, timing and plot stay as they were.
+    let timing_path = run_dir.join("timing.json");
+    let timing = if summary.steps_run == 0 {
+        // A finished run resumed: its checkpoint and timing stay as they were. A start killed
+        // after its last checkpoint may not have written them; the plot is redrawn below
+        // from metrics.jsonl (the same bytes), and the lost timing is said to be lost.
         eprintln!(
             "{} already holds all {} steps; nothing trained, {} unchanged",
             run_dir.display(),
             summary.steps,
             summary.checkpoint.display()
         );
-        return Ok(());
+        (!timing_path.exists()).then(|| {
+            json!({
+                "variant": config.policy.variant.name(),
+                "precompute": config.train.precompute,
+                "steps": 0,
+                "final_loss": summary.final_loss,
+                "note": "the start that trained this run was killed after its last checkpoint, \
+                         before it wrote its timing",
+            })
+        })
+    } else {
+        let per_step = summary.train_s / summary.steps_run.max(1) as f64;
+        eprintln!(
+            "trained {} steps ({:.1} s, {:.1} ms/step; precompute {:.1} s), final loss {:.4}; wrote {}",
+            summary.steps,
+            summary.train_s,
+            per_step * 1e3,
+            summary.precompute_s,
+            summary.final_loss,
+            summary.checkpoint.display()
+        );
+        Some(json!({
+            "variant": config.policy.variant.name(),
+            "precompute": config.train.precompute,
+            "precompute_s": summary.precompute_s,
+            "train_s": summary.train_s,
+            "steps": summary.steps_run,
+            "ms_per_step": per_step * 1e3,
+            "final_loss": summary.final_loss,
+        }))
+    };
+    if let Some(timing) = timing {
+        oflow_core::artifact::write_atomic(
+            &timing_path,
+            serde_json::to_string_pretty(&timing)?.as_bytes(),
+        )?;
     }
-    let per_step = summary.train_s / summary.steps_run.max(1) as f64;
-    eprintln!(
-        "trained {} steps ({:.1} s, {:.1} ms/step; precompute {:.1} s), final loss {:.4}; wrote {}",
-        summary.steps,
-        summary.train_s,
-        per_step * 1e3,
-        summary.precompute_s,
-        summary.final_loss,
-        summary.checkpoint.display()
-    );
-    let timing = json!({
-        "variant": config.policy.variant.name(),
-        "precompute": config.train.precompute,
-        "precompute_s": summary.precompute_s,
-        "train_s": summary.train_s,
-        "steps": summary.steps_run,
-        "ms_per_step": per_step * 1e3,
-        "final_loss": summary.final_loss,
-    });
-    oflow_core::artifact::write_atomic(
-        &run_dir.join("timing.json"),
-        serde_json::to_string_pretty(&timing)?.as_bytes(),
-    )?;
     crate::plot::loss_curve_titled(
         &run_dir.join("metrics.jsonl"),
         &run_dir.join("loss.png"),

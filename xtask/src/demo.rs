@@ -1406,6 +1406,17 @@ fn report(
             .unwrap_or(f64::NAN),
         met(gap >= 10.0)
     ));
+    // A baseline above 90 % leaves less than the goal's 10 points to gain: say so, so that a
+    // reader does not take the miss for a measured absence of the effect alone.
+    let headroom = 100.0 * (1.0 - b["success"].as_f64().unwrap_or(0.0));
+    if headroom < 10.0 {
+        md.push_str(&format!(
+            "  `no-foresight` solves {:.0} % of `conveyor-pick` here, so at most {headroom:.0} \
+             points are left to gain: the goal cannot be met on this benchmark, and the paired \
+             counts above are what measures the effect.\n",
+            100.0 - headroom
+        ));
+    }
     if o.robustness {
         let pooled = &results["paired"]["no-foresight"]["non_language_pooled"];
         let (w, l) = (
@@ -1808,7 +1819,21 @@ mod tests {
             assert!(md.contains(needle), "{needle:?} missing from:\n{md}");
         }
         assert!(!md.contains("validation seeds)"), "{md}");
+        assert!(!md.contains("points are left to gain"), "{md}");
         assert!(dir.join("figures/success.png").exists());
+        // A `no-foresight` that solves every `conveyor-pick` episode leaves no room for the
+        // +10-point goal: the report says so instead of only "not met".
+        std::fs::write(
+            dir.join("eval/no-foresight.json"),
+            eval([true; 4]).to_string(),
+        )
+        .unwrap();
+        report(&dir, &o, &base_file, &timings, 80.0).unwrap();
+        let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+        assert!(
+            md.contains("solves 100 % of `conveyor-pick` here, so at most 0 points are left"),
+            "{md}"
+        );
         // An evaluation file without per-episode outcomes cannot be paired: named.
         std::fs::write(
             dir.join("eval/plain.json"),

@@ -6,7 +6,8 @@
 //! that prints a Markdown table; copy it into `docs/BENCHMARKS.md` with the machine it ran on.
 //! `soak` drives the release `oflow serve` as a process (built first) for 10 minutes by
 //! default, so `all` leaves it out, as it does `vs-torch` (its own module: the foresight DiT,
-//! the action expert and DINOv2-B against PyTorch references, which need a 5.6 GB venv).
+//! the action expert and DINOv2-B against PyTorch references, which need a 5.6 GB venv), and
+//! `gpu` (its own module: the policy benchmark built with a GPU feature, for a GPU machine).
 
 use std::ffi::OsString;
 
@@ -18,6 +19,9 @@ pub fn run(args: &[String]) -> Result<()> {
     let which = args.first().map(String::as_str).unwrap_or("all");
     if which == "vs-torch" {
         return crate::vs_torch::run(&args[1..]);
+    }
+    if which == "gpu" {
+        return crate::gpu::bench(&args[1..]);
     }
     let targets: &[(&str, &str)] = match which {
         "sim" => &[("oflow-sim", "sim")],
@@ -40,7 +44,7 @@ pub fn run(args: &[String]) -> Result<()> {
         ],
         other => {
             bail!(
-                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak, vl, vs-torch or all"
+                "unknown benchmark '{other}': expected sim, data, encoder, foresight, factorization, policy, server, soak, vl, vs-torch, gpu or all"
             )
         }
     };

@@ -5,6 +5,7 @@ mod base;
 mod bench;
 mod demo;
 mod fuzz;
+mod gpu;
 mod metaworld;
 mod serve;
 mod test;
@@ -33,6 +34,7 @@ fn run() -> Result<()> {
         "test" => test::run(rest),
         "openpi-check" => test::openpi_check(rest),
         "bench" => bench::run(rest),
+        "check-gpu" => gpu::check(rest),
         "fuzz" => fuzz::run(rest),
         "demo" => demo::run(rest),
         "smoke" => demo::smoke(rest),
@@ -47,7 +49,8 @@ fn run() -> Result<()> {
                  tasks:\n  \
                  test [--wgpu]          fmt check, clippy, docs, every workspace test (phase timings)\n  \
                  openpi-check [--repeat N] [--python PY]  the openpi-client phase of `test`, N times (default 20)\n  \
-                 bench <sim|data|encoder|foresight|factorization|policy|server|soak|vl|vs-torch|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand; soak POLICY [--minutes N]: oflow serve under 16 clients; vs-torch [--config FILE] [--head-config FILE]: the foresight DiT, the action expert and DINOv2-B against PyTorch eager references, same shapes and threads, after a parity check)\n  \
+                 bench <sim|data|encoder|foresight|factorization|policy|server|soak|vl|vs-torch|gpu|all>  release-build benchmarks (results go to docs/BENCHMARKS.md by hand; soak POLICY [--minutes N]: oflow serve under 16 clients; vs-torch [--config FILE] [--head-config FILE]: the foresight DiT, the action expert and DINOv2-B against PyTorch eager references, same shapes and threads, after a parity check; gpu [--backend cuda|wgpu|vulkan] [--device SPEC] [--reps N]: the paper-size policy chunk and stage-I step on a GPU)\n  \
+                 check-gpu              cargo check of the oflow binary and the GPU benchmark with the cuda and wgpu features (no GPU needed)\n  \
                  fuzz [--minutes N]     the fuzz harnesses' long run (default 10 minutes; `test` runs a short pass)\n  \
                  demo [--run-dir DIR] [--robustness] [--episodes N] [--validation] [--retrain-base] [--retrain-encoder]  the main job: data, stage I, every variant fine-tuned from the shipped plain base, closed-loop evaluation on the test seeds (--validation: the validation seeds), paired statistics, report.md and results.json (--retrain-base: the base trained afresh; --retrain-encoder: stage 0 afresh instead of the shipped encoder, and with it the base)\n  \
                  smoke [--run-dir DIR]  the same pipeline with tiny settings (and on the tiny DINOv2 fixture)\n  \
@@ -61,7 +64,7 @@ fn run() -> Result<()> {
         }
         other => {
             bail!(
-                "unknown task '{other}': expected test, openpi-check, bench, fuzz, demo, smoke, metaworld, train-base, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
+                "unknown task '{other}': expected test, openpi-check, bench, check-gpu, fuzz, demo, smoke, metaworld, train-base, train-encoder, train-foresight or train-policy (see `cargo xtask help`)"
             )
         }
     }
@@ -94,6 +97,17 @@ fn run_cmd(cmd: &mut Command) -> Result<()> {
         .with_context(|| format!("cannot start {line}"))?;
     if !status.success() {
         bail!("{line} failed ({status})");
+    }
+    Ok(())
+}
+
+/// Give `cmd` a runtime folder when the environment has none: wgpu's Vulkan loader (lavapipe
+/// on a machine without a GPU) needs one.
+fn with_runtime_dir(cmd: &mut Command) -> Result<()> {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join("oflow-xdg");
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        cmd.env("XDG_RUNTIME_DIR", dir);
     }
     Ok(())
 }

@@ -5,8 +5,9 @@
 //! and the end-to-end package `oflow-tests`, which drives the `oflow` binary). Dependencies are
 //! optimized in test builds (see the workspace `Cargo.toml`), so the end-to-end tests run on an
 //! optimized build. Where FFmpeg's development libraries are installed, the `ffmpeg` feature
-//! is linted and its tests run last. `--wgpu` adds the feature-gated GPU-path test on a CPU
-//! wgpu adapter.
+//! is linted and its tests run last. `--wgpu` lints and runs the feature-gated GPU-path tests
+//! on a CPU wgpu adapter: a matmul with its backward, and a whole `oflow` policy, whose
+//! rollout must give the CPU's latents.
 
 use anyhow::{Context, Result, bail};
 
@@ -223,21 +224,26 @@ pub fn run(args: &[String]) -> Result<()> {
         timings.push((
             "wgpu",
             phase("wgpu", || {
-                let mut cmd = cargo();
-                cmd.args([
-                    "test",
+                // A matmul and its backward (oflow-core), and a whole `oflow` policy with its
+                // rollout against the CPU's (oflow-policy), linted and run with one feature
+                // set, so burn is built with wgpu once, not once per package.
+                let packages = [
                     "-p",
                     "oflow-core",
+                    "-p",
+                    "oflow-policy",
                     "--features",
-                    "wgpu",
+                    "oflow-core/wgpu,oflow-policy/wgpu",
+                ];
+                run_cmd(cargo().arg("clippy").args(packages).args([
+                    "--all-targets",
                     "--",
-                    "wgpu",
-                ]);
-                if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-                    let dir = std::env::temp_dir().join("oflow-xdg");
-                    std::fs::create_dir_all(&dir)?;
-                    cmd.env("XDG_RUNTIME_DIR", dir);
-                }
+                    "-D",
+                    "warnings",
+                ]))?;
+                let mut cmd = cargo();
+                cmd.arg("test").args(packages).args(["--", "wgpu"]);
+                crate::with_runtime_dir(&mut cmd)?;
                 run_cmd(&mut cmd)
             })?,
         ));

@@ -240,8 +240,8 @@ mod wgpu_tests {
         let cpu_grads = b.clone().matmul(b.clone()).sum().backward();
         let want = b.grad(&cpu_grads).unwrap();
         assert_eq!(
-            grad.into_data().to_vec::<f32>().unwrap(),
-            want.into_data().to_vec::<f32>().unwrap()
+            grad.into_data().try_to_vec::<f32>().unwrap(),
+            want.into_data().try_to_vec::<f32>().unwrap()
         );
     }
 }

@@ -339,16 +339,19 @@ fn read_f32<const D: usize>(
         })
 }
 
+/// Read a one-element bool tensor. Through an integer: backends store bools differently (the
+/// CPU as bytes, wgpu as `u32`), and reading one as native bools fails on the GPU.
 fn read_bool(tensor: Tensor<1, Bool>, what: &'static str) -> Result<bool, FactorizationError> {
-    let values =
-        tensor
-            .into_data()
-            .try_to_vec::<bool>()
-            .map_err(|e| FactorizationError::Readback {
-                what,
-                message: format!("{e:?}"),
-            })?;
-    Ok(values.first().copied().unwrap_or(false))
+    let values = tensor
+        .int()
+        .into_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .map_err(|e| FactorizationError::Readback {
+            what,
+            message: format!("{e:?}"),
+        })?;
+    Ok(values.first().is_some_and(|v| *v != 0))
 }
 
 /// Cluster sizes from a `[B, 1, K]` float count tensor.

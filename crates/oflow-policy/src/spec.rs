@@ -213,6 +213,51 @@ fn is_camera(o: &ObservationSource) -> bool {
 }
 
 impl PolicySpec {
+    /// An `oflow` spec for a policy built from random weights (benchmarks, backend parity
+    /// tests): the given head, foresight model and rollout, the default factorizer, the VL
+    /// stand-in at the head's width with `vl_pool` image tokens per side, identity latent
+    /// statistics, a 6-D state and 3-D actions, and the head's object branch set to match.
+    pub fn random_oflow(
+        head: ActionHeadConfig,
+        foresight: ForesightConfig,
+        rollout: RolloutConfig,
+        encoder: EncoderSpec,
+        vl_pool: usize,
+    ) -> Self {
+        let c = foresight.latent_dim;
+        let mut spec = Self {
+            variant: Variant::Oflow,
+            vl: StandInConfig {
+                width: head.backbone_embedding_dim,
+                encoder_dim: c,
+                pool: vl_pool,
+                ..Default::default()
+            },
+            head,
+            factorizer: FactorizerConfig::default(),
+            patch_pool: 1,
+            encoder,
+            grid: foresight.grid,
+            foresight: Some(ForesightSpec {
+                model: foresight,
+                rollout,
+                mean: vec![0.0; c],
+                std: vec![1.0; c],
+                history: 1,
+                history_stride: 0,
+            }),
+            state_dim: 6,
+            state_indices: None,
+            action_dim: 3,
+            embodiment: 0,
+            observation: Default::default(),
+            object_place_dim: 0,
+            backbone: None,
+        };
+        spec.head.objects = spec.object_branch();
+        spec
+    }
+
     /// Camera frames one inference reads: the current one plus the foresight's history
     /// (1 unless the variant rolls out a foresight model conditioned on several frames).
     pub fn history_frames(&self) -> usize {

@@ -26,7 +26,7 @@ use oflow_encoder::{
 use oflow_foresight::{DiffusionForcing, ForesightConfig, RolloutConfig};
 use oflow_nn::bench::median_time;
 use oflow_policy::checkpoint::PolicyWeights;
-use oflow_policy::{Latency, MinMax, Normalization, Policy, PolicyInput, PolicySpec};
+use oflow_policy::{Latency, Normalization, Policy, PolicyInput, PolicySpec};
 
 struct Size {
     name: &'static str,
@@ -247,14 +247,7 @@ fn main() {
         let spec = spec(&size);
         let built = Instant::now();
         let weights = PolicyWeights::init(&spec, 0, &device).unwrap();
-        let normalization = Normalization {
-            kind: "min_max".into(),
-            state: MinMax::from_rows(&[0.0; 6], 6),
-            action: MinMax {
-                min: vec![-1.0; 3],
-                max: vec![1.0; 3],
-            },
-        };
+        let normalization = Normalization::unit(6, 3);
         let policy =
             Policy::from_parts(spec, normalization, weights, size.encoder, &device).unwrap();
         eprintln!(

@@ -506,6 +506,22 @@ pub struct Normalization {
     pub action: MinMax,
 }
 
+impl Normalization {
+    /// Statistics that map states and actions in [−1, 1] to themselves, for policies built
+    /// from random weights (benchmarks, backend parity tests) that have no data to measure.
+    pub fn unit(state_dim: usize, action_dim: usize) -> Self {
+        let unit = |dim| MinMax {
+            min: vec![-1.0; dim],
+            max: vec![1.0; dim],
+        };
+        Self {
+            kind: "min_max".into(),
+            state: unit(state_dim),
+            action: unit(action_dim),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,7 +12,7 @@ use oflow_foresight::{ForesightConfig, RolloutConfig};
 use oflow_nn::bench::Perturb;
 use oflow_nn::noise::{Stream, rng_for};
 use oflow_policy::checkpoint::PolicyWeights;
-use oflow_policy::{MinMax, Normalization, Policy, PolicyInput, PolicySpec};
+use oflow_policy::{Normalization, Policy, PolicyInput, PolicySpec};
 
 fn spec() -> PolicySpec {
     // 24 features: 16 of the random projection, 8 of each patch's place.
@@ -64,14 +64,7 @@ fn spec() -> PolicySpec {
 fn policy(weights: PolicyWeights, device: &Device) -> Policy {
     let spec = spec();
     let encoder = ImageEncoder::from_spec(&spec.encoder, device).unwrap();
-    let normalization = Normalization {
-        kind: "min_max".into(),
-        state: MinMax::from_rows(&[0.0; 6], 6),
-        action: MinMax {
-            min: vec![-1.0; 3],
-            max: vec![1.0; 3],
-        },
-    };
+    let normalization = Normalization::unit(6, 3);
     let mut policy = Policy::from_parts(spec, normalization, weights, encoder, device).unwrap();
     // The flow starts from the noise's mean: the comparison is of the kernels, not of draws.
     policy.set_noise_scale(0.0).unwrap();

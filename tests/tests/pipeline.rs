@@ -341,6 +341,110 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     let own = open_loop(&privileged.join("policy.safetensors"), false);
     let swapped = open_loop(&privileged.join("policy.safetensors"), true);
     assert_eq!(own["tasks"], swapped["tasks"]);
+
+    // DAgger: the tiny policy drives `reach` after one demonstration, and the expert labels
+    // every frame it visits.
+    let collect_driven = |out: &Path, mix: &str| {
+        let out = ok(&[
+            "sim",
+            "collect",
+            "--task",
+            "reach",
+            "--episodes",
+            "1",
+            "--out",
+            s(out),
+            "--dagger-policy",
+            s(&policy),
+            "--dagger-episodes",
+            "2",
+            "--dagger-seed",
+            "40",
+            "--dagger-expert-mix",
+            mix,
+            "--json",
+        ]);
+        let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(
+            (&summary["episodes"], &summary["policy_driven"]),
+            (&Value::from(3), &Value::from(2)),
+            "{summary}"
+        );
+        let meta: Value = serde_json::from_slice(
+            &std::fs::read(summary["out"].as_str().unwrap().to_owned() + "/meta/oflow_sim.json")
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            meta["dagger"]["policy_sha256"],
+            oflow_core::artifact::sha256_file(&policy).unwrap()
+        );
+        let drivers: Vec<&Value> = meta["episodes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| &e["driver"])
+            .collect();
+        assert_eq!(
+            drivers,
+            [&Value::Null, &Value::from("policy"), &Value::from("policy")]
+        );
+        let dataset =
+            oflow_data::LeRobotDataset::open(Path::new(summary["out"].as_str().unwrap())).unwrap();
+        (1..3)
+            .map(|i| {
+                let e = dataset.read_episode(i).unwrap();
+                let column = |k: &str| e.vector(k).unwrap().data.clone();
+                (column("observation.state"), column("action"))
+            })
+            .collect::<Vec<_>>()
+    };
+    // With the expert's action executed at every step, a driven episode is the expert's clean
+    // run, recorded with its intended actions.
+    let expert_driven = collect_driven(&dir.join("dagger-expert"), "1");
+    let episode = oflow_sim::EnvConfig::new(oflow_sim::Task::Reach, 40);
+    let (mut env, mut expert) = (
+        oflow_sim::Env::new(episode.clone()).unwrap(),
+        oflow_sim::Expert::new(&episode),
+    );
+    let (mut states, mut actions) = (Vec::new(), Vec::new());
+    while !env.done() {
+        states.extend(env.state());
+        let action = expert.intended(&env);
+        actions.extend(action);
+        env.step(action).unwrap();
+    }
+    assert_eq!(expert_driven[0], (states, actions));
+    // The policy driving visits other states, and those are labeled too.
+    let policy_driven = collect_driven(&dir.join("dagger-policy"), "0");
+    assert_ne!(policy_driven[0].0, expert_driven[0].0);
+    assert!(
+        policy_driven
+            .iter()
+            .all(|(states, actions)| states.len() / oflow_sim::STATE_DIM == actions.len() / 3)
+    );
+    let bad = dir.join("dagger-bad");
+    let refused = |driver: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "sim",
+            "collect",
+            "--task",
+            "reach",
+            "--episodes",
+            "1",
+            "--out",
+            s(&bad),
+            "--dagger-policy",
+            s(driver),
+        ];
+        args.extend_from_slice(extra);
+        failure(&args)
+    };
+    let e = refused(&policy, &["--dagger-expert-mix", "1.5"]);
+    assert!(e.contains("--dagger-expert-mix 1.5"), "{e}");
+    let e = refused(&dir.join("foresight/foresight.safetensors"), &[]);
+    assert!(e.contains("expected 'policy'"), "{e}");
+    assert!(!bad.exists());
     let e = failure(&[
         "train-policy",
         "--config",

@@ -319,6 +319,7 @@ pub(crate) fn collect_or_reuse(dir: &Path, sim: &SimSource) -> Result<PathBuf> {
             dir,
             false,
             None,
+            None,
         )?;
         eprintln!(
             "collected {} episodes ({} frames) into {}",

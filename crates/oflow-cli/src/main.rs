@@ -5,6 +5,7 @@
 //! command writes only JSON to stdout. Listings (`oflow sim tasks`) print their lines to
 //! stdout.
 
+mod dagger;
 mod dataset_cmd;
 mod device_cmd;
 mod encoder_cmd;

@@ -750,16 +750,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
                 .iter()
                 .zip(&env_states)
                 .zip(&histories)
-                .map(|((o, e), history)| PolicyInput {
-                    image: RgbRef {
-                        width: o.image.width,
-                        height: o.image.height,
-                        data: &o.image.rgb,
-                    },
-                    state: e.as_ref().map_or(&o.state[..], |e| &e[..]),
-                    instruction: &o.instruction,
-                    history,
-                })
+                .map(|((o, e), history)| sim_input(o, e.as_ref(), history))
                 .collect();
             let out = policy.infer(&inputs, args.seed ^ (call << 20) ^ task_salt(task.name()))?;
             call += 1;
@@ -894,8 +885,27 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// A simulator observation as a policy's input: the privileged diagnostic reads
+/// `environment_state` instead of the robot state.
+pub(crate) fn sim_input<'a>(
+    observation: &'a oflow_sim::Observation,
+    environment_state: Option<&'a [f32; ENV_STATE_DIM]>,
+    history: &'a [RgbRef<'a>],
+) -> PolicyInput<'a> {
+    PolicyInput {
+        image: RgbRef {
+            width: observation.image.width,
+            height: observation.image.height,
+            data: &observation.image.rgb,
+        },
+        state: environment_state.map_or(&observation.state[..], |e| &e[..]),
+        instruction: &observation.instruction,
+        history,
+    }
+}
+
 /// Different tasks draw different policy noise for the same call index.
-fn task_salt(name: &str) -> u64 {
+pub(crate) fn task_salt(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
     })
@@ -903,7 +913,7 @@ fn task_salt(name: &str) -> u64 {
 
 /// The camera images of an episode's last `window + 1` steps (the current one last), from
 /// which a policy's history is taken.
-struct RecentFrames {
+pub(crate) struct RecentFrames {
     images: std::collections::VecDeque<oflow_sim::Image>,
     /// Step of `images[0]`.
     first_step: usize,
@@ -911,7 +921,7 @@ struct RecentFrames {
 }
 
 impl RecentFrames {
-    fn new(first: oflow_sim::Image, window: usize) -> Self {
+    pub(crate) fn new(first: oflow_sim::Image, window: usize) -> Self {
         Self {
             images: [first].into(),
             first_step: 0,
@@ -919,7 +929,7 @@ impl RecentFrames {
         }
     }
 
-    fn push(&mut self, image: oflow_sim::Image) {
+    pub(crate) fn push(&mut self, image: oflow_sim::Image) {
         self.images.push_back(image);
         if self.images.len() > self.window + 1 {
             self.images.pop_front();
@@ -929,7 +939,7 @@ impl RecentFrames {
 
     /// The `past` images `stride`, 2·`stride`, … steps before the current one, oldest first;
     /// steps before the episode's start give its first image, as in training.
-    fn before(&self, past: usize, stride: usize) -> Vec<RgbRef<'_>> {
+    pub(crate) fn before(&self, past: usize, stride: usize) -> Vec<RgbRef<'_>> {
         let now = self.first_step + self.images.len() - 1;
         (1..=past)
             .rev()

@@ -20,7 +20,8 @@ pub enum SimCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Record scripted-expert demonstrations as a LeRobot v2.1 dataset.
+    /// Record scripted-expert demonstrations as a LeRobot v2.1 dataset (with `--dagger-policy`,
+    /// also episodes a policy drives, labeled by the expert).
     Collect(CollectArgs),
     /// Render an expert episode as a PNG strip or (for a .gif path) an animated GIF.
     Render(RenderArgs),
@@ -92,6 +93,8 @@ pub struct CollectArgs {
     /// AV1 quantizer of `--video` (0-255, lower is larger and closer to the rendering).
     #[arg(long, default_value_t = Av1Options::default().quantizer, requires = "video")]
     video_quantizer: u8,
+    #[command(flatten)]
+    dagger: crate::dagger::DaggerArgs,
     /// Print a JSON summary to stdout.
     #[arg(long)]
     json: bool,
@@ -199,12 +202,16 @@ pub struct Collected {
     pub frames: usize,
     /// Failed expert runs that were skipped.
     pub skipped: usize,
+    /// Policy-driven episodes written (`dagger`), and how many of them succeeded.
+    pub driven: usize,
+    pub driven_successes: usize,
 }
 
 /// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
 /// LeRobot dataset at `out` (v2.1 with PNG frames, or v3.0 with AV1 video when `video` gives
 /// the encoder settings), with `injection`'s recovery noise in the executed actions of the
-/// tasks in `inject_tasks` (every task when `None`).
+/// tasks in `inject_tasks` (every task when `None`). With `dagger`, each task's demonstrations
+/// are followed by its policy-driven episodes, labeled by the expert.
 #[allow(clippy::too_many_arguments)]
 pub fn collect_dataset(
     tasks: &[Task],
@@ -216,6 +223,7 @@ pub fn collect_dataset(
     out: &Path,
     overwrite: bool,
     video: Option<Av1Options>,
+    dagger: Option<&crate::dagger::Dagger>,
 ) -> Result<Collected> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
@@ -255,10 +263,16 @@ pub fn collect_dataset(
         None => DatasetWriter::create(out, spec, overwrite),
     }
     .with_context(|| format!("creating dataset {}", out.display()))?;
-    let bar = crate::progress((tasks.len() * episodes) as u64, "collect");
+    let driven_per_task = dagger.map_or(0, |d| d.episodes());
+    let bar = crate::progress(
+        (tasks.len() * (episodes + driven_per_task)) as u64,
+        "collect",
+    );
     let mut provenance = Vec::new();
     let mut frames_written = 0usize;
     let mut skipped: Vec<serde_json::Value> = Vec::new();
+    let (mut driven, mut driven_ok) = (0usize, 0usize);
+    let mut driven_successes = serde_json::Map::new();
     for task in tasks {
         let injection = if injected(task) {
             injection
@@ -299,9 +313,25 @@ pub fn collect_dataset(
             }
             next_seed += 1;
         }
+        if let Some(dagger) = dagger {
+            bar.set_message(format!("{task} driven by {}", dagger.path().display()));
+            let mut ok = 0usize;
+            dagger.drive(*task, size, |e| {
+                writer.add_episode(&e.instruction, &e.frames)?;
+                frames_written += e.frames.len();
+                provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": e.seed,
+                                       "length": e.frames.len(), "driver": "policy", "success": e.success}));
+                driven += 1;
+                ok += usize::from(e.success);
+                bar.inc(1);
+                Ok(())
+            })?;
+            driven_successes.insert(task.name().into(), ok.into());
+            driven_ok += ok;
+        }
     }
     bar.finish_and_clear();
-    let meta = json!({
+    let mut meta = json!({
         "generator": "oflow-sim",
         "version": env!("CARGO_PKG_VERSION"),
         "image_size": size,
@@ -314,6 +344,9 @@ pub fn collect_dataset(
         "episodes": provenance,
         "skipped_failed_expert_runs": skipped,
     });
+    if let Some(dagger) = dagger {
+        meta["dagger"] = dagger.provenance(&driven_successes.into());
+    }
     writer.write_meta_file(
         "oflow_sim.json",
         serde_json::to_string_pretty(&meta)?.as_bytes(),
@@ -325,12 +358,15 @@ pub fn collect_dataset(
         episodes,
         frames: frames_written,
         skipped: skipped.len(),
+        driven,
+        driven_successes: driven_ok,
     })
 }
 
 fn collect(args: CollectArgs) -> Result<()> {
     let tasks = parse_tasks(&args.task)?;
     let inject_tasks = args.inject_tasks.as_deref().map(parse_tasks).transpose()?;
+    let dagger = crate::dagger::Dagger::from_args(&args.dagger)?;
     let c = collect_dataset(
         &tasks,
         args.episodes,
@@ -347,11 +383,13 @@ fn collect(args: CollectArgs) -> Result<()> {
             quantizer: args.video_quantizer,
             ..Av1Options::default()
         }),
+        dagger.as_ref(),
     )?;
     if args.json {
         println!(
             "{}",
-            json!({"out": c.out, "episodes": c.episodes, "frames": c.frames, "skipped": c.skipped})
+            json!({"out": c.out, "episodes": c.episodes, "frames": c.frames, "skipped": c.skipped,
+                   "policy_driven": c.driven, "policy_driven_successes": c.driven_successes})
         );
     } else {
         eprintln!(
@@ -361,6 +399,12 @@ fn collect(args: CollectArgs) -> Result<()> {
             c.out.display(),
             c.skipped
         );
+        if c.driven > 0 {
+            eprintln!(
+                "{} of the episodes were driven by the policy and labeled by the expert ({} of them succeeded)",
+                c.driven, c.driven_successes
+            );
+        }
     }
     Ok(())
 }

@@ -9,11 +9,15 @@
 //! ([`Expert::act_and_label`]) is what the expert wanted at the state it reached. A policy
 //! trained on such demonstrations has seen states off the expert's narrow path, and what to
 //! do from them.
+//!
+//! [`Expert::intended`] labels states that something else (a policy) reached, for DAgger: the
+//! expert follows the episode without acting in it.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::env::{Env, EnvConfig, STREAM_EXPERT, STREAM_INJECTION, stream};
+use crate::physics::{GRASP_OPENING, GRASP_RADIUS};
 use crate::scene::{BLOCK_HALF, GRIPPER_RADIUS, Privileged, dist};
 use crate::task::Task;
 use crate::{CONTROL_HZ, MAX_SPEED};
@@ -163,11 +167,7 @@ impl Expert {
         if !self.injection.is_active() {
             return (executed, executed);
         }
-        let intended = if free {
-            scale(motion, self.speed)
-        } else {
-            motion
-        };
+        let intended = self.intended_motion(motion, free);
         let label = clamp(intended, grip);
         let std = self.injection.motion_std;
         let mut noisy = executed;
@@ -197,6 +197,95 @@ impl Expert {
             noisy[2] = 1.0;
         }
         (noisy, label)
+    }
+
+    /// The action the expert wants at the current state of `env` when something else drives:
+    /// its per-episode speed, without its hesitations, noise or injection. It advances the
+    /// state machine as [`Expert::act`] does, so call it once per step, and first sets the
+    /// phase from the state wherever the driver did what this expert would not have (see
+    /// `observe`). This is the label DAgger (Ross et al., 2011) records while a policy acts.
+    pub fn intended(&mut self, env: &Env) -> [f32; 3] {
+        let s = env.privileged();
+        self.observe(&s);
+        let (motion, grip, free) = self.decide(&s);
+        let intended = self.intended_motion(motion, free);
+        [
+            intended[0].clamp(-1.0, 1.0),
+            intended[1].clamp(-1.0, 1.0),
+            grip,
+        ]
+    }
+
+    /// Set the phase from the state where the state contradicts it. A driver that is not this
+    /// expert closes, pushes and lets go where the expert would not have, and the state
+    /// machine alone would then label against what the gripper is doing: an "open" at every
+    /// step of a closing about to catch the ball (its Close phase starts only at its own,
+    /// tighter, distance), or "go behind the block" while the block is already being pushed
+    /// along its line. So here:
+    ///
+    /// - a closing that can still grasp (the opening above the grasp opening, the object
+    ///   within the grasp radius) is finished (Close), and any other partly closed empty
+    ///   gripper reopens (Reopen);
+    /// - holding the object means carrying it (`pick-place`, `conveyor-pick`);
+    /// - in `push`, a gripper on the line behind the block, where Push would stay, pushes.
+    ///
+    /// On the expert's own path this changes nothing but the moment a missed grasp reopens.
+    fn observe(&mut self, s: &Privileged) {
+        let Some(i) = s.target_object else {
+            return;
+        };
+        let object = s.objects[i];
+        let q = s.gripper_pos;
+        let holding = s.held == Some(i);
+        let grasping = s.opening > GRASP_OPENING && dist(object.pos, q) <= GRASP_RADIUS;
+        let partly_closed = !holding && s.opening < 0.99;
+        let close_or_reopen = |phase: Phase| {
+            if grasping && phase != Phase::Reopen {
+                Phase::Close
+            } else {
+                Phase::Reopen
+            }
+        };
+        match self.task {
+            Task::Reach => {}
+            Task::Push => {
+                let Some(goal) = s.goal else {
+                    return;
+                };
+                let dir = unit(sub(goal, object.pos));
+                let perp = [-dir[1], dir[0]];
+                let contact = GRIPPER_RADIUS + BLOCK_HALF;
+                let rel = sub(q, object.pos);
+                let (along, lateral) = (dot(rel, dir), dot(rel, perp));
+                let on_line = lateral.abs() <= 0.022
+                    && (-(contact + 0.045)..=-contact * 0.7).contains(&along);
+                if self.phase == Phase::Approach && on_line {
+                    self.phase = Phase::Push;
+                }
+            }
+            Task::PickPlace | Task::ConveyorPick => match self.phase {
+                // Letting go at the goal and backing off after it open the gripper on purpose;
+                // Carry notices a lost object itself.
+                Phase::Release | Phase::Retreat | Phase::Carry => {}
+                _ if holding => self.phase = Phase::Carry,
+                phase if partly_closed => self.phase = close_or_reopen(phase),
+                _ => {}
+            },
+            Task::Handover => {
+                if partly_closed {
+                    self.phase = close_or_reopen(self.phase);
+                }
+            }
+        }
+    }
+
+    /// A free motion at the episode's speed; deliberate motions (grasping, holding) as decided.
+    fn intended_motion(&self, motion: V, free: bool) -> V {
+        if free {
+            scale(motion, self.speed)
+        } else {
+            motion
+        }
     }
 
     /// The next action to execute for the current state of `env` (with injection, the noisy

@@ -16,7 +16,7 @@ pub(crate) const GRASP_RADIUS: f32 = 0.045;
 /// Opening change per control step (a full close takes three steps).
 const OPENING_RATE: f32 = 0.34;
 /// A closing gripper grasps when its opening crosses this value.
-const GRASP_OPENING: f32 = 0.35;
+pub(crate) const GRASP_OPENING: f32 = 0.35;
 /// A closed gripper collides (pushes) below this opening.
 const CONTACT_OPENING: f32 = 0.5;
 /// How fast a belt entrains the objects on it (1/s).

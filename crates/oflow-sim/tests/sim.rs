@@ -247,6 +247,74 @@ fn injected_noise_changes_what_is_executed_not_what_is_recorded() {
     }
 }
 
+/// What DAgger records while a policy drives: clean enough that the expert driven by its own
+/// labels solves the tasks, and true to the gripper's state when the driver closed it where
+/// the expert would not have.
+#[test]
+fn intended_actions_solve_the_tasks_and_follow_a_premature_close() {
+    for task in Task::ALL {
+        let solved = (0..10)
+            .filter(|&s| {
+                let config = EnvConfig::new(task, 3000 + s);
+                let mut env = Env::new(config.clone()).unwrap();
+                let mut expert = Expert::new(&config);
+                while !env.done() {
+                    let action = expert.intended(&env);
+                    env.step(action).unwrap();
+                }
+                env.success()
+            })
+            .count();
+        assert!(
+            solved >= 9,
+            "{task}: its intended actions solved {solved} of 10"
+        );
+    }
+    let distance = |env: &Env| {
+        let p = env.privileged();
+        let o = p.objects[p.target_object.unwrap()].pos;
+        ((o[0] - p.gripper_pos[0]).powi(2) + (o[1] - p.gripper_pos[1]).powi(2)).sqrt()
+    };
+    for task in [Task::PickPlace, Task::ConveyorPick, Task::Handover] {
+        let (mut early_closes, mut early_catches) = (0, 0);
+        for seed in 0..24 {
+            let config = EnvConfig::new(task, 3100 + seed);
+            // A close far from the object is undone.
+            let mut env = Env::new(config.clone()).unwrap();
+            let mut expert = Expert::new(&config);
+            assert!(
+                distance(&env) > 0.1,
+                "{task} {seed}: starts near the object"
+            );
+            env.step([0.0, 0.0, 1.0]).unwrap();
+            assert_eq!(expert.intended(&env)[2], -1.0, "{task} {seed}: reopen");
+            // A close begun within the grasp radius, before the expert would close, is
+            // finished: the label keeps closing until the object is held.
+            let mut env = Env::new(config.clone()).unwrap();
+            let mut expert = Expert::new(&config);
+            let mut closed_early = false;
+            while !env.done() && env.privileged().held.is_none() {
+                let mut action = expert.intended(&env);
+                let d = distance(&env);
+                if !closed_early && action[2] < 0.0 && d < 0.045 && d > 0.02 {
+                    closed_early = true;
+                    action[2] = 1.0;
+                } else if closed_early {
+                    assert_eq!(action[2], 1.0, "{task} {seed}: the close is undone");
+                }
+                env.step(action).unwrap();
+            }
+            early_closes += usize::from(closed_early);
+            early_catches += usize::from(closed_early && env.privileged().held.is_some());
+        }
+        eprintln!("{task}: {early_catches} of {early_closes} early closes caught");
+        assert!(
+            early_closes >= 4 && early_catches * 4 >= early_closes * 3,
+            "{task}: {early_catches} of {early_closes} early closes caught"
+        );
+    }
+}
+
 #[test]
 fn target_mask_covers_the_named_object_and_loses_what_the_gripper_hides() {
     let size = 112u32;

@@ -1,0 +1,313 @@
+//! Policy-driven episodes labeled by the scripted expert (DAgger, Ross et al., 2011), for
+//! `oflow sim collect --dagger-policy`.
+//!
+//! A policy trained on expert demonstrations only ever saw the expert's narrow path, so it
+//! does not know what to do once its own small errors take it off that path (a grasp closed
+//! beside a rolling ball, a block pushed askew). Here the policy drives the simulator, batched
+//! over a task's episodes as `oflow eval` does, and every frame it visits is recorded with the
+//! action the expert wants at that state ([`oflow_sim::Expert::intended`]). Trained on together
+//! with the demonstrations, those frames teach the recovery the demonstrations lack. This
+//! module runs and records the episodes; writing them into a dataset is `oflow sim collect`'s.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Result, bail};
+use clap::Args;
+use oflow_data::FrameRecord;
+use oflow_encoder::RgbRef;
+use oflow_policy::{ObservationSource, Policy, PolicyInput};
+use oflow_sim::{ENV_STATE_DIM, Env, EnvConfig, Expert, STATE_DIM, Task};
+use serde_json::json;
+
+use crate::policy_cmd::{RecentFrames, WeightFolders, load_policy, sim_input, task_salt};
+
+/// `oflow sim collect`'s DAgger options.
+#[derive(Args, Clone, Debug, Default)]
+pub struct DaggerArgs {
+    /// After the demonstrations, record episodes driven by this policy
+    /// (RUN/policy.safetensors), each frame labeled with the expert's action at that state.
+    #[arg(long, value_name = "POLICY")]
+    pub dagger_policy: Option<PathBuf>,
+    /// Policy-driven episodes per task, successful or not.
+    #[arg(long, default_value_t = 100, requires = "dagger_policy")]
+    pub dagger_episodes: usize,
+    /// First seed of the policy-driven episodes (episode k uses seed + k); keep them apart
+    /// from the demonstrations' and the evaluation's seeds.
+    #[arg(long, default_value_t = 1_000, requires = "dagger_policy")]
+    pub dagger_seed: u64,
+    /// Actions executed per predicted chunk (`oflow eval --exec-horizon`).
+    #[arg(long, default_value_t = 8, requires = "dagger_policy")]
+    pub dagger_exec_horizon: usize,
+    /// The policy sampler's initial noise scale (`oflow eval --noise-scale`; 0 is what the
+    /// demo evaluates with).
+    #[arg(long, default_value_t = 0.0, requires = "dagger_policy")]
+    pub dagger_noise_scale: f32,
+    /// Probability per step of executing the expert's action instead of the policy's (DAgger's
+    /// β; 0: the policy alone drives).
+    #[arg(long, default_value_t = 0.0, requires = "dagger_policy")]
+    pub dagger_expert_mix: f32,
+    #[command(flatten)]
+    pub folders: WeightFolders,
+    /// Compute device of the policy.
+    #[arg(long, default_value = "flex", requires = "dagger_policy")]
+    pub dagger_device: String,
+}
+
+/// Policy-driven episodes stepped together: at 112 px a group's frames take about 1 GB.
+pub const LOCKSTEP: usize = 300;
+
+/// A loaded driving policy and how it drives.
+pub struct Dagger {
+    policy: Policy,
+    path: PathBuf,
+    sha256: String,
+    episodes: usize,
+    seed: u64,
+    exec_horizon: usize,
+    expert_mix: f32,
+    noise_scale: f32,
+}
+
+/// One recorded policy-driven episode.
+pub struct DaggerEpisode {
+    pub seed: u64,
+    pub instruction: String,
+    pub success: bool,
+    /// Observations as the policy saw them, actions the expert's labels.
+    pub frames: Vec<FrameRecord>,
+}
+
+impl Dagger {
+    /// Load and check the policy the options name; `None` without `--dagger-policy`.
+    pub fn from_args(args: &DaggerArgs) -> Result<Option<Self>> {
+        let Some(path) = &args.dagger_policy else {
+            return Ok(None);
+        };
+        if args.dagger_episodes == 0 {
+            bail!("--dagger-episodes must be at least 1");
+        }
+        if args.dagger_exec_horizon == 0 {
+            bail!("--dagger-exec-horizon must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&args.dagger_expert_mix) {
+            bail!(
+                "--dagger-expert-mix {}: expected a probability in [0, 1]",
+                args.dagger_expert_mix
+            );
+        }
+        let mut policy = load_policy(path, &args.folders, &args.dagger_device)?;
+        policy.set_noise_scale(args.dagger_noise_scale)?;
+        let state_dim = match policy.spec().observation {
+            ObservationSource::EnvironmentState => ENV_STATE_DIM,
+            _ => STATE_DIM,
+        };
+        if policy.state_dim() != state_dim || policy.action_dim() != 3 {
+            bail!(
+                "{}: the policy takes {} {} values and gives {} action values, the simulator has {state_dim} and 3",
+                path.display(),
+                policy.state_dim(),
+                policy.spec().observation.state_key(),
+                policy.action_dim()
+            );
+        }
+        if args.dagger_exec_horizon > policy.horizon() {
+            bail!(
+                "--dagger-exec-horizon {} exceeds {}'s chunk of {} actions",
+                args.dagger_exec_horizon,
+                path.display(),
+                policy.horizon()
+            );
+        }
+        Ok(Some(Self {
+            sha256: oflow_core::artifact::sha256_file(path)?,
+            policy,
+            path: path.clone(),
+            episodes: args.dagger_episodes,
+            seed: args.dagger_seed,
+            exec_horizon: args.dagger_exec_horizon,
+            expert_mix: args.dagger_expert_mix,
+            noise_scale: args.dagger_noise_scale,
+        }))
+    }
+
+    /// What the dataset's provenance records of it.
+    pub fn provenance(&self, successes: &serde_json::Value) -> serde_json::Value {
+        json!({
+            "policy": self.path.display().to_string(),
+            "policy_sha256": self.sha256,
+            "episodes_per_task": self.episodes,
+            "seed": self.seed,
+            "exec_horizon": self.exec_horizon,
+            "noise_scale": self.noise_scale,
+            "expert_mix": self.expert_mix,
+            "successes": successes,
+        })
+    }
+
+    /// Policy-driven episodes per task.
+    pub fn episodes(&self) -> usize {
+        self.episodes
+    }
+
+    /// The policy file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Run the task's policy-driven episodes and hand each to `record`, in seed order. They
+    /// run in lockstep groups of [`LOCKSTEP`] (one batched policy call per chunk), so that
+    /// memory holds one group's frames, not every episode's.
+    pub fn drive(
+        &self,
+        task: Task,
+        image_size: u32,
+        mut record: impl FnMut(DaggerEpisode) -> Result<()>,
+    ) -> Result<()> {
+        let end = self.seed + self.episodes as u64;
+        let mut first = self.seed;
+        while first < end {
+            let last = end.min(first + LOCKSTEP as u64);
+            for episode in self.drive_group(task, image_size, first..last)? {
+                record(episode)?;
+            }
+            first = last;
+        }
+        Ok(())
+    }
+
+    /// The episodes of `seeds`, stepped in lockstep.
+    fn drive_group(
+        &self,
+        task: Task,
+        image_size: u32,
+        seeds: std::ops::Range<u64>,
+    ) -> Result<Vec<DaggerEpisode>> {
+        let configs: Vec<EnvConfig> = seeds
+            .map(|seed| EnvConfig::new(task, seed).with_image_size(image_size))
+            .collect();
+        let mut envs = configs
+            .iter()
+            .map(|c| Env::new(c.clone()))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut experts: Vec<Expert> = configs.iter().map(Expert::new).collect();
+        let mut frames: Vec<Vec<FrameRecord>> = vec![Vec::new(); envs.len()];
+        let privileged = self.policy.spec().observation == ObservationSource::EnvironmentState;
+        let (past, stride) = (
+            self.policy.history_frames() - 1,
+            self.policy.history_stride(),
+        );
+        let mut recent: Vec<RecentFrames> = if past > 0 {
+            envs.iter()
+                .map(|e| RecentFrames::new(e.render(), past * stride))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let mut call = 0u64;
+        loop {
+            let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].done()).collect();
+            if active.is_empty() {
+                break;
+            }
+            let mut observations: Vec<Option<oflow_sim::Observation>> = active
+                .iter()
+                .map(|&i| Some(envs[i].observation()))
+                .collect();
+            let env_states: Vec<_> = active
+                .iter()
+                .map(|&i| privileged.then(|| envs[i].environment_state()))
+                .collect();
+            let chunks = {
+                let histories: Vec<Vec<RgbRef<'_>>> = active
+                    .iter()
+                    .map(|&i| recent.get(i).map_or(Vec::new(), |r| r.before(past, stride)))
+                    .collect();
+                let inputs: Vec<PolicyInput<'_>> = observations
+                    .iter()
+                    .zip(&env_states)
+                    .zip(&histories)
+                    .map(|((o, e), history)| {
+                        let o = o.as_ref().expect("every observation is present here");
+                        sim_input(o, e.as_ref(), history)
+                    })
+                    .collect();
+                let seed = self.seed ^ (call << 20) ^ task_salt(task.name());
+                self.policy.infer(&inputs, seed)?.actions
+            };
+            call += 1;
+            for ((chunk, &i), first) in chunks.iter().zip(&active).zip(&mut observations) {
+                for action in chunk.chunks_exact(3).take(self.exec_horizon) {
+                    if envs[i].done() {
+                        break;
+                    }
+                    let env = &mut envs[i];
+                    let observation = first.take().unwrap_or_else(|| env.observation());
+                    let label = experts[i].intended(env);
+                    let step = env.step_count() as u64;
+                    let executed = if expert_turn(configs[i].seed, step, self.expert_mix) {
+                        label
+                    } else {
+                        [action[0], action[1], action[2]]
+                    };
+                    frames[i].push(FrameRecord {
+                        images: vec![observation.image.rgb],
+                        state: observation.state.to_vec(),
+                        action: label.to_vec(),
+                        environment_state: env.environment_state().to_vec(),
+                    });
+                    env.step(executed)?;
+                    if let Some(r) = recent.get_mut(i) {
+                        r.push(env.render());
+                    }
+                }
+            }
+        }
+        Ok(envs
+            .iter()
+            .zip(configs)
+            .zip(frames)
+            .map(|((env, config), frames)| DaggerEpisode {
+                seed: config.seed,
+                instruction: env.instruction().to_string(),
+                success: env.success(),
+                frames,
+            })
+            .collect())
+    }
+}
+
+/// Whether the expert's action is executed at this step of the episode: a Bernoulli draw of
+/// probability `mix` from a hash of (seed, step), so a collection is reproducible.
+fn expert_turn(seed: u64, step: u64, mix: f32) -> bool {
+    if mix <= 0.0 {
+        return false;
+    }
+    // SplitMix64 of the pair.
+    let mut z = seed
+        .wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(step)
+        .wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    ((z >> 40) as f32 / (1u64 << 24) as f32) < mix
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expert_turns_come_at_the_asked_rate_and_repeat() {
+        let draws = |mix| {
+            (0..20_000u64)
+                .filter(|&s| expert_turn(7 + s / 100, s % 100, mix))
+                .count()
+        };
+        assert_eq!(draws(0.0), 0);
+        assert_eq!(draws(1.0), 20_000);
+        let quarter = draws(0.25);
+        assert!((4_600..5_400).contains(&quarter), "{quarter} of 20000");
+        assert_eq!(draws(0.25), quarter);
+    }
+}

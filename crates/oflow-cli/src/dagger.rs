@@ -14,12 +14,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, bail};
 use clap::Args;
 use oflow_data::FrameRecord;
-use oflow_encoder::RgbRef;
-use oflow_policy::{ObservationSource, Policy, PolicyInput};
-use oflow_sim::{ENV_STATE_DIM, Env, EnvConfig, Expert, STATE_DIM, Task};
+use oflow_policy::Policy;
+use oflow_sim::{Env, EnvConfig, Expert, Task};
 use serde_json::json;
 
-use crate::policy_cmd::{RecentFrames, WeightFolders, load_policy, sim_input, task_salt};
+use crate::policy_cmd::{RecentFrames, WeightFolders, check_sim_policy, infer_active, load_policy};
 
 /// `oflow sim collect`'s DAgger options.
 #[derive(Args, Clone, Debug, Default)]
@@ -97,27 +96,12 @@ impl Dagger {
         }
         let mut policy = load_policy(path, &args.folders, &args.dagger_device)?;
         policy.set_noise_scale(args.dagger_noise_scale)?;
-        let state_dim = match policy.spec().observation {
-            ObservationSource::EnvironmentState => ENV_STATE_DIM,
-            _ => STATE_DIM,
-        };
-        if policy.state_dim() != state_dim || policy.action_dim() != 3 {
-            bail!(
-                "{}: the policy takes {} {} values and gives {} action values, the simulator has {state_dim} and 3",
-                path.display(),
-                policy.state_dim(),
-                policy.spec().observation.state_key(),
-                policy.action_dim()
-            );
-        }
-        if args.dagger_exec_horizon > policy.horizon() {
-            bail!(
-                "--dagger-exec-horizon {} exceeds {}'s chunk of {} actions",
-                args.dagger_exec_horizon,
-                path.display(),
-                policy.horizon()
-            );
-        }
+        check_sim_policy(
+            &policy,
+            path,
+            "--dagger-exec-horizon",
+            args.dagger_exec_horizon,
+        )?;
         Ok(Some(Self {
             sha256: oflow_core::artifact::sha256_file(path)?,
             policy,
@@ -191,57 +175,23 @@ impl Dagger {
             .collect::<Result<Vec<_>, _>>()?;
         let mut experts: Vec<Expert> = configs.iter().map(Expert::new).collect();
         let mut frames: Vec<Vec<FrameRecord>> = vec![Vec::new(); envs.len()];
-        let privileged = self.policy.spec().observation == ObservationSource::EnvironmentState;
-        let (past, stride) = (
-            self.policy.history_frames() - 1,
-            self.policy.history_stride(),
-        );
-        let mut recent: Vec<RecentFrames> = if past > 0 {
-            envs.iter()
-                .map(|e| RecentFrames::new(e.render(), past * stride))
-                .collect()
-        } else {
-            Vec::new()
-        };
+        let mut recent = RecentFrames::for_policy(&self.policy, &envs);
         let mut call = 0u64;
         loop {
             let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].done()).collect();
             if active.is_empty() {
                 break;
             }
-            let mut observations: Vec<Option<oflow_sim::Observation>> = active
-                .iter()
-                .map(|&i| Some(envs[i].observation()))
-                .collect();
-            let env_states: Vec<_> = active
-                .iter()
-                .map(|&i| privileged.then(|| envs[i].environment_state()))
-                .collect();
-            let chunks = {
-                let histories: Vec<Vec<RgbRef<'_>>> = active
-                    .iter()
-                    .map(|&i| recent.get(i).map_or(Vec::new(), |r| r.before(past, stride)))
-                    .collect();
-                let inputs: Vec<PolicyInput<'_>> = observations
-                    .iter()
-                    .zip(&env_states)
-                    .zip(&histories)
-                    .map(|((o, e), history)| {
-                        let o = o.as_ref().expect("every observation is present here");
-                        sim_input(o, e.as_ref(), history)
-                    })
-                    .collect();
-                let seed = self.seed ^ (call << 20) ^ task_salt(task.name());
-                self.policy.infer(&inputs, seed)?.actions
-            };
+            let chunks =
+                infer_active(&self.policy, &envs, &active, &recent, self.seed, task, call)?.actions;
             call += 1;
-            for ((chunk, &i), first) in chunks.iter().zip(&active).zip(&mut observations) {
+            for (chunk, &i) in chunks.iter().zip(&active) {
                 for action in chunk.chunks_exact(3).take(self.exec_horizon) {
                     if envs[i].done() {
                         break;
                     }
                     let env = &mut envs[i];
-                    let observation = first.take().unwrap_or_else(|| env.observation());
+                    let observation = env.observation();
                     let label = experts[i].intended(env);
                     let step = env.step_count() as u64;
                     let executed = if expert_turn(configs[i].seed, step, self.expert_mix) {

@@ -655,30 +655,11 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     }
     let mut policy = load_policy(&args.policy, &args.folders, &args.device)?;
     policy.set_noise_scale(args.noise_scale)?;
-    // The privileged diagnostic reads the simulator's environment state instead of the robot
-    // state (and masks the image); it is evaluated the same way and labeled in the report.
-    let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
-    let sim_state_dim = if privileged { ENV_STATE_DIM } else { STATE_DIM };
-    if policy.state_dim() != sim_state_dim || policy.action_dim() != 3 {
-        bail!(
-            "{}: the policy takes {} {} values and gives {} action values, the simulator has {sim_state_dim} and 3",
-            args.policy.display(),
-            policy.state_dim(),
-            policy.spec().observation.state_key(),
-            policy.action_dim()
-        );
-    }
+    check_sim_policy(&policy, &args.policy, "--exec-horizon", args.exec_horizon)?;
     if let Some(m) = args.ensemble
         && !m.is_finite()
     {
         bail!("--ensemble {m}: expected a finite weight coefficient (ACT uses 0.01)");
-    }
-    if args.exec_horizon > policy.horizon() {
-        bail!(
-            "--exec-horizon {} exceeds the policy's chunk of {} actions",
-            args.exec_horizon,
-            policy.horizon()
-        );
     }
     let tasks = crate::sim_cmd::parse_tasks(&args.task)?;
     let perturbation = args
@@ -714,16 +695,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         for (k, f) in frames.iter_mut().enumerate() {
             f.push(envs[k].render());
         }
-        // A policy whose foresight reads earlier frames gets them from each episode's recent
-        // camera images.
-        let (past, stride) = (policy.history_frames() - 1, policy.history_stride());
-        let mut recent: Vec<RecentFrames> = if past > 0 {
-            envs.iter()
-                .map(|e| RecentFrames::new(e.render(), past * stride))
-                .collect()
-        } else {
-            Vec::new()
-        };
+        let mut recent = RecentFrames::for_policy(&policy, &envs);
         let mut ensembles: Vec<TemporalEnsemble> = match args.ensemble {
             Some(m) => (0..envs.len())
                 .map(|_| TemporalEnsemble::new(m, 3))
@@ -736,27 +708,11 @@ pub fn eval(args: EvalArgs) -> Result<()> {
             if active.is_empty() {
                 break;
             }
-            let observations: Vec<_> = active.iter().map(|&i| envs[i].observation()).collect();
-            // Only the privileged diagnostic reads the environment state.
-            let env_states: Vec<_> = active
-                .iter()
-                .map(|&i| privileged.then(|| envs[i].environment_state()))
-                .collect();
-            let histories: Vec<Vec<RgbRef<'_>>> = active
-                .iter()
-                .map(|&i| recent.get(i).map_or(Vec::new(), |r| r.before(past, stride)))
-                .collect();
-            let inputs: Vec<PolicyInput<'_>> = observations
-                .iter()
-                .zip(&env_states)
-                .zip(&histories)
-                .map(|((o, e), history)| sim_input(o, e.as_ref(), history))
-                .collect();
-            let out = policy.infer(&inputs, args.seed ^ (call << 20) ^ task_salt(task.name()))?;
+            let out = infer_active(&policy, &envs, &active, &recent, args.seed, *task, call)?;
             call += 1;
             latency.sum.add(&out.latency);
             latency.calls += 1;
-            latency.observations += inputs.len();
+            latency.observations += active.len();
             for (chunk, &i) in out.actions.iter().zip(&active) {
                 if let Some(e) = ensembles.get_mut(i) {
                     e.push(envs[i].step_count() as u64, chunk);
@@ -885,27 +841,80 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// A simulator observation as a policy's input: the privileged diagnostic reads
-/// `environment_state` instead of the robot state.
-pub(crate) fn sim_input<'a>(
-    observation: &'a oflow_sim::Observation,
-    environment_state: Option<&'a [f32; ENV_STATE_DIM]>,
-    history: &'a [RgbRef<'a>],
-) -> PolicyInput<'a> {
-    PolicyInput {
-        image: RgbRef {
-            width: observation.image.width,
-            height: observation.image.height,
-            data: &observation.image.rgb,
-        },
-        state: environment_state.map_or(&observation.state[..], |e| &e[..]),
-        instruction: &observation.instruction,
-        history,
+/// Refuse a policy the simulator cannot drive: other state or action sizes than the
+/// simulator's (the privileged diagnostic reads the environment state), or a chunk shorter
+/// than the `exec_horizon` that the option `flag` asks for.
+pub(crate) fn check_sim_policy(
+    policy: &Policy,
+    path: &Path,
+    flag: &str,
+    exec_horizon: usize,
+) -> Result<()> {
+    let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
+    let sim_state_dim = if privileged { ENV_STATE_DIM } else { STATE_DIM };
+    if policy.state_dim() != sim_state_dim || policy.action_dim() != 3 {
+        bail!(
+            "{}: the policy takes {} {} values and gives {} action values, the simulator has {sim_state_dim} and 3",
+            path.display(),
+            policy.state_dim(),
+            policy.spec().observation.state_key(),
+            policy.action_dim()
+        );
     }
+    if exec_horizon > policy.horizon() {
+        bail!(
+            "{flag} {exec_horizon} exceeds the policy's chunk of {} actions ({})",
+            policy.horizon(),
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// One batched policy call for the episodes `active` of `envs` (call number `call` of a
+/// task's lockstep run, whose noise it derives from `seed`): each episode's observation, its
+/// environment state for the privileged diagnostic (which reads it instead of the robot
+/// state), and its earlier frames from `recent` for a policy with history.
+pub(crate) fn infer_active(
+    policy: &Policy,
+    envs: &[Env],
+    active: &[usize],
+    recent: &[RecentFrames],
+    seed: u64,
+    task: oflow_sim::Task,
+    call: u64,
+) -> Result<oflow_policy::Inference> {
+    let privileged = policy.spec().observation == ObservationSource::EnvironmentState;
+    let (past, stride) = (policy.history_frames() - 1, policy.history_stride());
+    let observations: Vec<_> = active.iter().map(|&i| envs[i].observation()).collect();
+    let env_states: Vec<_> = active
+        .iter()
+        .map(|&i| privileged.then(|| envs[i].environment_state()))
+        .collect();
+    let histories: Vec<Vec<RgbRef<'_>>> = active
+        .iter()
+        .map(|&i| recent.get(i).map_or(Vec::new(), |r| r.before(past, stride)))
+        .collect();
+    let inputs: Vec<PolicyInput<'_>> = observations
+        .iter()
+        .zip(&env_states)
+        .zip(&histories)
+        .map(|((o, e), history)| PolicyInput {
+            image: RgbRef {
+                width: o.image.width,
+                height: o.image.height,
+                data: &o.image.rgb,
+            },
+            state: e.as_ref().map_or(&o.state[..], |e| &e[..]),
+            instruction: &o.instruction,
+            history,
+        })
+        .collect();
+    Ok(policy.infer(&inputs, seed ^ (call << 20) ^ task_salt(task.name()))?)
 }
 
 /// Different tasks draw different policy noise for the same call index.
-pub(crate) fn task_salt(name: &str) -> u64 {
+fn task_salt(name: &str) -> u64 {
     name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
     })
@@ -921,7 +930,18 @@ pub(crate) struct RecentFrames {
 }
 
 impl RecentFrames {
-    pub(crate) fn new(first: oflow_sim::Image, window: usize) -> Self {
+    /// One ring per episode of `envs` for a policy whose foresight reads earlier frames
+    /// (none for a policy without history), each starting at the episode's first image.
+    pub(crate) fn for_policy(policy: &Policy, envs: &[Env]) -> Vec<Self> {
+        let past = policy.history_frames() - 1;
+        if past == 0 {
+            return Vec::new();
+        }
+        let window = past * policy.history_stride();
+        envs.iter().map(|e| Self::new(e.render(), window)).collect()
+    }
+
+    fn new(first: oflow_sim::Image, window: usize) -> Self {
         Self {
             images: [first].into(),
             first_step: 0,
@@ -939,7 +959,7 @@ impl RecentFrames {
 
     /// The `past` images `stride`, 2·`stride`, … steps before the current one, oldest first;
     /// steps before the episode's start give its first image, as in training.
-    pub(crate) fn before(&self, past: usize, stride: usize) -> Vec<RgbRef<'_>> {
+    fn before(&self, past: usize, stride: usize) -> Vec<RgbRef<'_>> {
         let now = self.first_step + self.images.len() - 1;
         (1..=past)
             .rev()

@@ -271,8 +271,8 @@ pub fn collect_dataset(
     let mut provenance = Vec::new();
     let mut frames_written = 0usize;
     let mut skipped: Vec<serde_json::Value> = Vec::new();
-    let (mut driven, mut driven_ok) = (0usize, 0usize);
     let mut driven_successes = serde_json::Map::new();
+    let mut driven_ok = 0usize;
     for task in tasks {
         let injection = if injected(task) {
             injection
@@ -321,7 +321,6 @@ pub fn collect_dataset(
                 frames_written += e.frames.len();
                 provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": e.seed,
                                        "length": e.frames.len(), "driver": "policy", "success": e.success}));
-                driven += 1;
                 ok += usize::from(e.success);
                 bar.inc(1);
                 Ok(())
@@ -358,7 +357,7 @@ pub fn collect_dataset(
         episodes,
         frames: frames_written,
         skipped: skipped.len(),
-        driven,
+        driven: tasks.len() * driven_per_task,
         driven_successes: driven_ok,
     })
 }

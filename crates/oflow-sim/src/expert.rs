@@ -106,6 +106,11 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
+/// The action of a motion and a grip command, the motion clamped to the action range.
+fn action(motion: V, grip: f32) -> [f32; 3] {
+    [motion[0].clamp(-1.0, 1.0), motion[1].clamp(-1.0, 1.0), grip]
+}
+
 /// Velocity command toward `to`: covers 70 % of the remaining distance per step, at most
 /// `max` of full speed.
 fn toward(from: V, to: V, max: f32) -> V {
@@ -162,13 +167,12 @@ impl Expert {
         let s = env.privileged();
         let (motion, grip, free) = self.decide(&s);
         let executed_motion = if free { self.perturb(motion) } else { motion };
-        let clamp = |m: V, g: f32| [m[0].clamp(-1.0, 1.0), m[1].clamp(-1.0, 1.0), g];
-        let executed = clamp(executed_motion, grip);
+        let executed = action(executed_motion, grip);
         if !self.injection.is_active() {
             return (executed, executed);
         }
         let intended = self.intended_motion(motion, free);
-        let label = clamp(intended, grip);
+        let label = action(intended, grip);
         let std = self.injection.motion_std;
         let mut noisy = executed;
         // A deliberate stop (holding the ball still, releasing) stays a stop: the success of
@@ -208,12 +212,7 @@ impl Expert {
         let s = env.privileged();
         self.observe(&s);
         let (motion, grip, free) = self.decide(&s);
-        let intended = self.intended_motion(motion, free);
-        [
-            intended[0].clamp(-1.0, 1.0),
-            intended[1].clamp(-1.0, 1.0),
-            grip,
-        ]
+        action(self.intended_motion(motion, free), grip)
     }
 
     /// Set the phase from the state where the state contradicts it. A driver that is not this

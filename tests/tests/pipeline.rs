@@ -344,8 +344,8 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
 
     // DAgger: the tiny policy drives `reach` after one demonstration, and the expert labels
     // every frame it visits.
-    let collect_driven = |out: &Path, mix: &str| {
-        let out = ok(&[
+    let collect_driven = |out: &Path, mix: &str, seed: &str, extra: &[&str]| {
+        let mut args = vec![
             "sim",
             "collect",
             "--task",
@@ -359,15 +359,18 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
             "--dagger-episodes",
             "2",
             "--dagger-seed",
-            "40",
+            seed,
             "--dagger-expert-mix",
             mix,
             "--json",
-        ]);
+        ];
+        args.extend_from_slice(extra);
+        let out = ok(&args);
         let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let recorded = summary["policy_driven_recorded"].as_u64().unwrap() as usize;
         assert_eq!(
             (&summary["episodes"], &summary["policy_driven"]),
-            (&Value::from(3), &Value::from(2)),
+            (&Value::from(1 + recorded), &Value::from(2)),
             "{summary}"
         );
         let meta: Value = serde_json::from_slice(
@@ -385,23 +388,27 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
             .iter()
             .map(|e| &e["driver"])
             .collect();
-        assert_eq!(
-            drivers,
-            [&Value::Null, &Value::from("policy"), &Value::from("policy")]
-        );
+        assert_eq!(drivers[0], &Value::Null);
+        assert!(drivers[1..].iter().all(|d| *d == "policy"), "{drivers:?}");
+        let takeover_steps: Vec<Option<usize>> = meta["episodes"].as_array().unwrap()[1..]
+            .iter()
+            .map(|e| e["takeover_step"].as_u64().map(|t| t as usize))
+            .collect();
         let dataset =
             oflow_data::LeRobotDataset::open(Path::new(summary["out"].as_str().unwrap())).unwrap();
-        (1..3)
+        let episodes = (1..1 + recorded)
             .map(|i| {
                 let e = dataset.read_episode(i).unwrap();
                 let column = |k: &str| e.vector(k).unwrap().data.clone();
                 (column("observation.state"), column("action"))
             })
-            .collect::<Vec<_>>()
+            .collect::<Vec<_>>();
+        (episodes, takeover_steps, meta)
     };
     // With the expert's action executed at every step, a driven episode is the expert's clean
     // run, recorded with its intended actions.
-    let expert_driven = collect_driven(&dir.join("dagger-expert"), "1");
+    let (expert_driven, steps, _) = collect_driven(&dir.join("dagger-expert"), "1", "40", &[]);
+    assert_eq!(steps, [None, None]);
     let episode = oflow_sim::EnvConfig::new(oflow_sim::Task::Reach, 40);
     let (mut env, mut expert) = (
         oflow_sim::Env::new(episode.clone()).unwrap(),
@@ -415,8 +422,47 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
         env.step(action).unwrap();
     }
     assert_eq!(expert_driven[0], (states, actions));
+    // With a takeover, only the part from the takeover step on is recorded: of the expert's
+    // own run, its tail, bit for bit. Seed 41's expert takes over at step 7; seed 42's at
+    // step 49 of `reach`'s 50, after its episode ended, so it records nothing.
+    let (taken_over, steps, meta) = collect_driven(
+        &dir.join("dagger-takeover"),
+        "1",
+        "41",
+        &["--dagger-takeover"],
+    );
+    assert_eq!(steps, [Some(7)]);
+    let (states, actions) = &expert_driven[1];
+    assert_eq!(
+        taken_over[0],
+        (
+            states[7 * oflow_sim::STATE_DIM..].to_vec(),
+            actions[7 * 3..].to_vec()
+        )
+    );
+    let untaken = &meta["dagger"]["not_recorded"];
+    assert_eq!(
+        (&untaken[0]["seed"], &untaken[0]["takeover_step"]),
+        (&Value::from(42), &Value::from(49)),
+        "{untaken}"
+    );
     // The policy driving visits other states, and those are labeled too.
-    let policy_driven = collect_driven(&dir.join("dagger-policy"), "0");
+    let (policy_driven, _, _) = collect_driven(&dir.join("dagger-policy"), "0", "40", &[]);
+    // Only the solved ones, when asked: the rest are listed, not recorded.
+    let (solved, _, meta) = collect_driven(
+        &dir.join("dagger-solved"),
+        "0",
+        "40",
+        &["--dagger-solved-only"],
+    );
+    let unsolved = meta["dagger"]["not_recorded"].as_array().unwrap();
+    assert_eq!(solved.len() + unsolved.len(), 2);
+    assert!(
+        unsolved.iter().all(|e| e["success"] == false),
+        "{unsolved:?}"
+    );
+    let solved_count: u64 = meta["dagger"]["successes"]["reach"].as_u64().unwrap();
+    assert_eq!(solved.len() as u64, solved_count);
     assert_ne!(policy_driven[0].0, expert_driven[0].0);
     assert!(
         policy_driven

@@ -8,6 +8,14 @@
 //! action the expert wants at that state ([`oflow_sim::Expert::intended`]). Trained on together
 //! with the demonstrations, those frames teach the recovery the demonstrations lack. This
 //! module runs and records the episodes; writing them into a dataset is `oflow sim collect`'s.
+//!
+//! A policy that acts in chunks trains on each frame's next 16 recorded actions, not on one.
+//! Where the policy drives, those later labels are the expert's wishes at states the
+//! *policy's* later actions reached: after a catch, a policy that lets the ball go has its
+//! hold labeled "hold, then open and chase". With `--dagger-takeover` the policy drives only
+//! up to a step drawn per episode, the expert drives from there, and only the expert's part is
+//! recorded: every recorded chunk is then the expert's own plan from its frame, and the first
+//! frame is a state the policy led to.
 
 use std::path::{Path, PathBuf};
 
@@ -45,6 +53,15 @@ pub struct DaggerArgs {
     /// β; 0: the policy alone drives).
     #[arg(long, default_value_t = 0.0, requires = "dagger_policy")]
     pub dagger_expert_mix: f32,
+    /// The expert takes over each driven episode at a step drawn uniformly below the task's
+    /// step limit, and only the frames from there on are recorded (see the module docs); an
+    /// episode that ends first records nothing.
+    #[arg(long, requires = "dagger_policy")]
+    pub dagger_takeover: bool,
+    /// Record only the driven episodes that ended solved (with `--dagger-takeover`: those the
+    /// expert's recovery solved); the others are listed in the provenance, not recorded.
+    #[arg(long, requires = "dagger_policy")]
+    pub dagger_solved_only: bool,
     #[command(flatten)]
     pub folders: WeightFolders,
     /// Compute device of the policy.
@@ -65,6 +82,8 @@ pub struct Dagger {
     exec_horizon: usize,
     expert_mix: f32,
     noise_scale: f32,
+    takeover: bool,
+    solved_only: bool,
 }
 
 /// One recorded policy-driven episode.
@@ -72,7 +91,11 @@ pub struct DaggerEpisode {
     pub seed: u64,
     pub instruction: String,
     pub success: bool,
-    /// Observations as the policy saw them, actions the expert's labels.
+    /// With `--dagger-takeover`, the step at which the expert took over (the first recorded
+    /// frame's step).
+    pub takeover_step: Option<u32>,
+    /// Observations as the driver saw them, actions the expert's labels (with a takeover,
+    /// from the takeover step on; empty if the episode ended before it).
     pub frames: Vec<FrameRecord>,
 }
 
@@ -111,6 +134,8 @@ impl Dagger {
             exec_horizon: args.dagger_exec_horizon,
             expert_mix: args.dagger_expert_mix,
             noise_scale: args.dagger_noise_scale,
+            takeover: args.dagger_takeover,
+            solved_only: args.dagger_solved_only,
         }))
     }
 
@@ -124,6 +149,8 @@ impl Dagger {
             "exec_horizon": self.exec_horizon,
             "noise_scale": self.noise_scale,
             "expert_mix": self.expert_mix,
+            "takeover": self.takeover,
+            "solved_only": self.solved_only,
             "successes": successes,
         })
     }
@@ -131,6 +158,12 @@ impl Dagger {
     /// Policy-driven episodes per task.
     pub fn episodes(&self) -> usize {
         self.episodes
+    }
+
+    /// Whether an episode is recorded: it has frames, and it ended solved where
+    /// `--dagger-solved-only` asks for that.
+    pub fn records(&self, episode: &DaggerEpisode) -> bool {
+        !episode.frames.is_empty() && (episode.success || !self.solved_only)
     }
 
     /// The policy file.
@@ -174,6 +207,13 @@ impl Dagger {
             .map(|c| Env::new(c.clone()))
             .collect::<Result<Vec<_>, _>>()?;
         let mut experts: Vec<Expert> = configs.iter().map(Expert::new).collect();
+        let takeovers: Vec<Option<u32>> = configs
+            .iter()
+            .map(|c| {
+                self.takeover
+                    .then(|| takeover_step(c.seed, task.step_limit()))
+            })
+            .collect();
         let mut frames: Vec<Vec<FrameRecord>> = vec![Vec::new(); envs.len()];
         let mut recent = RecentFrames::for_policy(&self.policy, &envs);
         let mut call = 0u64;
@@ -187,24 +227,31 @@ impl Dagger {
             call += 1;
             for (chunk, &i) in chunks.iter().zip(&active) {
                 for action in chunk.chunks_exact(3).take(self.exec_horizon) {
-                    if envs[i].done() {
+                    let env = &mut envs[i];
+                    if env.done() {
                         break;
                     }
-                    let env = &mut envs[i];
+                    let step = env.step_count();
+                    if takeovers[i].is_some_and(|t| step >= t) {
+                        // The expert drives to the episode's end; the policy is not asked again.
+                        while !env.done() {
+                            let observation = env.observation();
+                            let label = experts[i].intended(env);
+                            frames[i].push(frame_record(env, observation, label));
+                            env.step(label)?;
+                        }
+                        break;
+                    }
                     let observation = env.observation();
                     let label = experts[i].intended(env);
-                    let step = env.step_count() as u64;
-                    let executed = if expert_turn(configs[i].seed, step, self.expert_mix) {
+                    let executed = if expert_turn(configs[i].seed, step as u64, self.expert_mix) {
                         label
                     } else {
                         [action[0], action[1], action[2]]
                     };
-                    frames[i].push(FrameRecord {
-                        images: vec![observation.image.rgb],
-                        state: observation.state.to_vec(),
-                        action: label.to_vec(),
-                        environment_state: env.environment_state().to_vec(),
-                    });
+                    if takeovers[i].is_none() {
+                        frames[i].push(frame_record(env, observation, label));
+                    }
                     env.step(executed)?;
                     if let Some(r) = recent.get_mut(i) {
                         r.push(env.render());
@@ -216,14 +263,39 @@ impl Dagger {
             .iter()
             .zip(configs)
             .zip(frames)
-            .map(|((env, config), frames)| DaggerEpisode {
+            .zip(takeovers)
+            .map(|(((env, config), frames), takeover_step)| DaggerEpisode {
                 seed: config.seed,
                 instruction: env.instruction().to_string(),
                 success: env.success(),
+                takeover_step,
                 frames,
             })
             .collect())
     }
+}
+
+/// A frame as recorded: the observation the driver acted on, labeled with the expert's action.
+fn frame_record(env: &Env, observation: oflow_sim::Observation, label: [f32; 3]) -> FrameRecord {
+    FrameRecord {
+        images: vec![observation.image.rgb],
+        state: observation.state.to_vec(),
+        action: label.to_vec(),
+        environment_state: env.environment_state().to_vec(),
+    }
+}
+
+/// The step at which the expert takes over the episode of `seed`: uniform in
+/// `0..step_limit`, from a hash of the seed of its own (not [`expert_turn`]'s draws).
+fn takeover_step(seed: u64, step_limit: u32) -> u32 {
+    (splitmix(seed ^ 0x7a6b_0c0e_d15c_a11e) % u64::from(step_limit.max(1))) as u32
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
 }
 
 /// Whether the expert's action is executed at this step of the episode: a Bernoulli draw of
@@ -233,13 +305,7 @@ fn expert_turn(seed: u64, step: u64, mix: f32) -> bool {
         return false;
     }
     // SplitMix64 of the pair.
-    let mut z = seed
-        .wrapping_mul(0x9e37_79b9_7f4a_7c15)
-        .wrapping_add(step)
-        .wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^= z >> 31;
+    let z = splitmix(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(step));
     ((z >> 40) as f32 / (1u64 << 24) as f32) < mix
 }
 
@@ -259,5 +325,19 @@ mod tests {
         let quarter = draws(0.25);
         assert!((4_600..5_400).contains(&quarter), "{quarter} of 20000");
         assert_eq!(draws(0.25), quarter);
+    }
+
+    #[test]
+    fn takeover_steps_cover_the_step_limit_and_repeat() {
+        let steps: Vec<u32> = (0..4_000u64).map(|s| takeover_step(s, 80)).collect();
+        assert!(steps.iter().all(|&t| t < 80));
+        let mut seen = [0usize; 80];
+        for &t in &steps {
+            seen[t as usize] += 1;
+        }
+        // 50 expected per step; a uniform draw stays well inside this.
+        assert!(seen.iter().all(|&n| (20..90).contains(&n)), "{seen:?}");
+        assert_eq!(takeover_step(17, 80), steps[17]);
+        assert_eq!(takeover_step(3, 1), 0);
     }
 }

@@ -202,9 +202,11 @@ pub struct Collected {
     pub frames: usize,
     /// Failed expert runs that were skipped.
     pub skipped: usize,
-    /// Policy-driven episodes written (`dagger`), and how many of them succeeded.
+    /// Policy-driven episodes run (`dagger`), and how many of them succeeded.
     pub driven: usize,
     pub driven_successes: usize,
+    /// Policy-driven episodes written (with a takeover, those that had not ended before it).
+    pub driven_recorded: usize,
 }
 
 /// Record `episodes` successful expert episodes of each task (seeds from `seed` on) into a new
@@ -273,6 +275,7 @@ pub fn collect_dataset(
     let mut skipped: Vec<serde_json::Value> = Vec::new();
     let mut driven_successes = serde_json::Map::new();
     let mut driven_ok = 0usize;
+    let mut untaken: Vec<serde_json::Value> = Vec::new();
     for task in tasks {
         let injection = if injected(task) {
             injection
@@ -317,12 +320,23 @@ pub fn collect_dataset(
             bar.set_message(format!("{task} driven by {}", dagger.path().display()));
             let mut ok = 0usize;
             dagger.drive(*task, size, |e| {
-                writer.add_episode(&e.instruction, &e.frames)?;
-                frames_written += e.frames.len();
-                provenance.push(json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": e.seed,
-                                       "length": e.frames.len(), "driver": "policy", "success": e.success}));
                 ok += usize::from(e.success);
                 bar.inc(1);
+                if !dagger.records(&e) {
+                    // It ended before the expert's takeover (nothing of it is the expert's),
+                    // or unsolved where only solved ones are kept.
+                    untaken.push(json!({"task": task.name(), "seed": e.seed, "success": e.success,
+                                        "takeover_step": e.takeover_step}));
+                    return Ok(());
+                }
+                writer.add_episode(&e.instruction, &e.frames)?;
+                frames_written += e.frames.len();
+                let mut entry = json!({"episode_index": writer.episodes() - 1, "task": task.name(), "seed": e.seed,
+                                       "length": e.frames.len(), "driver": "policy", "success": e.success});
+                if let Some(step) = e.takeover_step {
+                    entry["takeover_step"] = step.into();
+                }
+                provenance.push(entry);
                 Ok(())
             })?;
             driven_successes.insert(task.name().into(), ok.into());
@@ -345,6 +359,7 @@ pub fn collect_dataset(
     });
     if let Some(dagger) = dagger {
         meta["dagger"] = dagger.provenance(&driven_successes.into());
+        meta["dagger"]["not_recorded"] = untaken.clone().into();
     }
     writer.write_meta_file(
         "oflow_sim.json",
@@ -358,6 +373,7 @@ pub fn collect_dataset(
         frames: frames_written,
         skipped: skipped.len(),
         driven: tasks.len() * driven_per_task,
+        driven_recorded: tasks.len() * driven_per_task - untaken.len(),
         driven_successes: driven_ok,
     })
 }
@@ -388,7 +404,8 @@ fn collect(args: CollectArgs) -> Result<()> {
         println!(
             "{}",
             json!({"out": c.out, "episodes": c.episodes, "frames": c.frames, "skipped": c.skipped,
-                   "policy_driven": c.driven, "policy_driven_successes": c.driven_successes})
+                   "policy_driven": c.driven, "policy_driven_recorded": c.driven_recorded,
+                   "policy_driven_successes": c.driven_successes})
         );
     } else {
         eprintln!(
@@ -400,8 +417,8 @@ fn collect(args: CollectArgs) -> Result<()> {
         );
         if c.driven > 0 {
             eprintln!(
-                "{} of the episodes were driven by the policy and labeled by the expert ({} of them succeeded)",
-                c.driven, c.driven_successes
+                "{} episodes were driven by the policy and labeled by the expert ({} of them succeeded, {} recorded)",
+                c.driven, c.driven_successes, c.driven_recorded
             );
         }
     }

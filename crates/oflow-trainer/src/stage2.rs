@@ -2,7 +2,8 @@
 //! foresight model frozen.
 //!
 //! Samples are (frame, 16-step action chunk) pairs of every frame of every episode; chunks
-//! that run past the episode end repeat the last action and are masked. States and actions
+//! that run past the episode end repeat the last action, left out of the loss or trained
+//! (`[train] past_end`, [`PastEnd`]). States and actions
 //! are min-max normalized to [−1, 1] with the training data's statistics (stored in the
 //! policy), padded to the head's widths, and the loss is the masked velocity MSE at
 //! GR00T's Beta(1.5, 1) times. The frozen stages (rollout, factorization) go through the
@@ -182,6 +183,47 @@ pub struct PolicyTrainSettings {
     /// How each step draws its samples (default `frame`: uniformly over every frame).
     #[serde(default, skip_serializing_if = "Sampling::is_frame")]
     pub sampling: Sampling,
+    /// What the loss makes of a chunk's actions past its episode's end (default `masked`).
+    #[serde(default, skip_serializing_if = "PastEnd::is_masked")]
+    pub past_end: PastEnd,
+}
+
+/// The loss on the actions of a chunk that runs past its episode's end. Those positions
+/// always hold the episode's last action; the choice is whether they are trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PastEnd {
+    /// Left out of the loss (LeRobot's `action_is_pad`): the head learns nothing there, so a
+    /// frame near an episode's end constrains only its chunk's first actions.
+    #[default]
+    Masked,
+    /// Trained as the episode's last action repeated (GR00T's `first_last` padding). Where an
+    /// episode ends in a state the expert would keep (holding a ball still, resting at a
+    /// marker), the chunk's tail is then that state's action, not whatever the head
+    /// extrapolates from similar frames of other episodes.
+    Last,
+}
+
+impl PastEnd {
+    fn is_masked(&self) -> bool {
+        *self == PastEnd::Masked
+    }
+}
+
+/// The loss weights of one chunk, `padded_dim` per step: 1 on the dataset's `action_dim`
+/// entries of the steps the loss trains (`in_episode`'s, and with [`PastEnd::Last`] every
+/// step), 0 on the head's padding.
+fn push_loss_mask(
+    in_episode: &[bool],
+    past_end: PastEnd,
+    action_dim: usize,
+    padded_dim: usize,
+    mask: &mut Vec<f32>,
+) {
+    for &inside in in_episode {
+        let trained = inside || past_end == PastEnd::Last;
+        mask.extend((0..padded_dim).map(|j| f32::from(u8::from(trained && j < action_dim))));
+    }
 }
 
 /// How stage II draws a batch from its frames.
@@ -1125,11 +1167,10 @@ pub fn train_policy(
         for &i in &picks {
             let sample = &data.samples[i];
             spec.push_model_state(&data.normalization.state, &sample.state, &mut states);
-            for (k, row) in sample.actions.chunks_exact(data.action_dim).enumerate() {
+            for row in sample.actions.chunks_exact(data.action_dim) {
                 data.normalization.action.push_padded(row, a, &mut actions);
-                let real = if sample.mask[k] { 1.0 } else { 0.0 };
-                mask.extend((0..a).map(|j| if j < data.action_dim { real } else { 0.0 }));
             }
+            push_loss_mask(&sample.mask, t.past_end, data.action_dim, a, &mut mask);
         }
         let tensor = |v: Vec<f32>, shape: [usize; 3]| {
             Tensor::<3>::from_data(TensorData::new(v, shape), &train_device)
@@ -1557,6 +1598,26 @@ mod tests {
         let by_episode = share(Sampling::Episode, &mut rng);
         assert!((by_frame - 1.0 / 32.0).abs() < 0.005, "{by_frame}");
         assert!((by_episode - 0.5).abs() < 0.02, "{by_episode}");
+    }
+
+    #[test]
+    fn past_end_masks_or_trains_the_chunk_tail() {
+        let in_episode = [true, true, false];
+        let mut masked = Vec::new();
+        push_loss_mask(&in_episode, PastEnd::Masked, 2, 3, &mut masked);
+        assert_eq!(masked, [1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        let mut last = Vec::new();
+        push_loss_mask(&in_episode, PastEnd::Last, 2, 3, &mut last);
+        assert_eq!(last, [1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0]);
+        #[derive(Deserialize)]
+        struct T {
+            #[serde(default)]
+            past_end: PastEnd,
+        }
+        let t: T = serde_json::from_str("{}").unwrap();
+        assert_eq!(t.past_end, PastEnd::Masked);
+        let t: T = serde_json::from_str(r#"{"past_end": "last"}"#).unwrap();
+        assert_eq!(t.past_end, PastEnd::Last);
     }
 
     #[test]

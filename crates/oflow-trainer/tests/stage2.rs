@@ -242,6 +242,7 @@ fn config(variant: Variant, steps: u64) -> PolicyTrainConfig {
             checkpoint_every: 3,
             precompute: true,
             sampling: Default::default(),
+            past_end: Default::default(),
         },
     }
 }

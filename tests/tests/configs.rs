@@ -189,7 +189,7 @@ fn the_shipped_encoder_is_the_documented_file_and_loads_as_dinov2() {
 /// The SHA-256 of `configs/policies/sim-plain-base.safetensors`, also stated in docs/POLICY.md.
 /// Retraining the base (`cargo xtask train-base --install`) changes both.
 const SHIPPED_BASE_SHA256: &str =
-    "abe48bfc47bedfb655b05733d05f8a4fcac1d3e87806c61f074a47e19dd721c8";
+    "586dc87b8f53c1b3b7f033a4d330d046a72b92ebdd5138ee2c2279d94739fc3d";
 
 #[test]
 fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
@@ -204,7 +204,11 @@ fn the_shipped_base_is_the_documented_file_and_reads_the_shipped_encoder() {
     // The demo fine-tunes it with demo-policy.toml: the inputs it learned in its last phases
     // must be the same; its first two phases read the same inputs without the word slot code.
     let demo: toml::Value = section("demo-policy.toml", "policy");
-    for file in ["base-policy-words.toml", "base-policy-words-anneal.toml"] {
+    for file in [
+        "base-policy-words.toml",
+        "base-policy-words-anneal.toml",
+        "base-policy-dagger.toml",
+    ] {
         let phase: toml::Value = section(file, "policy");
         assert_eq!(
             phase, demo,

@@ -1277,14 +1277,21 @@ fn report(
          config's `branch_lr`) from one `plain` base, the \
          stand-in for the pretrained VLA OFlow fine-tunes: {base_origin}, trained for \
          {base_steps} steps in all on {BASE_EPISODES_PER_TASK} demonstrations per task \
-         (`configs/base-policy.toml`, then its continuations `configs/base-policy-continue.toml`, `-words.toml` and `-words-anneal.toml`). The fine-tuned `plain` is the control for the extra \
+         (`configs/base-policy.toml`, then its continuations `configs/base-policy-continue.toml`, `-words.toml` and `-words-anneal.toml`{dagger}). The fine-tuned `plain` is the control for the extra \
          training. Closed loop runs the deterministic sampler (`--noise-scale \
          {EVAL_NOISE_SCALE}`), chosen on the validation seeds, and executes 8 actions of \
          each 16-step chunk.\n\n",
         base_origin = if o.retrain_base {
             "trained in this run (`--retrain-base`)".to_string()
         } else {
-            format!("the shipped `{SHIPPED_BASE}` (`cargo xtask train-base`)")
+            format!("the shipped `{SHIPPED_BASE}` (docs/POLICY.md)")
+        },
+        dagger = if o.retrain_base {
+            ""
+        } else {
+            ", and for the shipped file `configs/base-policy-dagger.toml` twice, each time on \
+             the demonstrations plus episodes the previous phase drove itself, taken over by the \
+             expert (DAgger)"
         },
     ));
     md.push_str(&format!(

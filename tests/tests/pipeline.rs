@@ -41,6 +41,23 @@ fn config(name: &str) -> String {
     format!("{}/../configs/{name}", env!("CARGO_MANIFEST_DIR"))
 }
 
+/// `oflow sim collect` of one `reach` demonstration into `out`, followed by episodes `driver`
+/// drives (the DAgger options' common part).
+fn dagger_collect<'a>(out: &'a Path, driver: &'a Path) -> Vec<&'a str> {
+    vec![
+        "sim",
+        "collect",
+        "--task",
+        "reach",
+        "--episodes",
+        "1",
+        "--out",
+        s(out),
+        "--dagger-policy",
+        s(driver),
+    ]
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 temp path")
 }
@@ -345,17 +362,8 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     // DAgger: the tiny policy drives `reach` after one demonstration, and the expert labels
     // every frame it visits.
     let collect_driven = |out: &Path, mix: &str, seed: &str, extra: &[&str]| {
-        let mut args = vec![
-            "sim",
-            "collect",
-            "--task",
-            "reach",
-            "--episodes",
-            "1",
-            "--out",
-            s(out),
-            "--dagger-policy",
-            s(&policy),
+        let mut args = dagger_collect(out, &policy);
+        args.extend_from_slice(&[
             "--dagger-episodes",
             "2",
             "--dagger-seed",
@@ -363,7 +371,7 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
             "--dagger-expert-mix",
             mix,
             "--json",
-        ];
+        ]);
         args.extend_from_slice(extra);
         let out = ok(&args);
         let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -471,18 +479,7 @@ fn tiny_pipeline_trains_evaluates_and_refuses_wrong_files() {
     );
     let bad = dir.join("dagger-bad");
     let refused = |driver: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "sim",
-            "collect",
-            "--task",
-            "reach",
-            "--episodes",
-            "1",
-            "--out",
-            s(&bad),
-            "--dagger-policy",
-            s(driver),
-        ];
+        let mut args = dagger_collect(&bad, driver);
         args.extend_from_slice(extra);
         failure(&args)
     };

@@ -275,7 +275,7 @@ pub fn collect_dataset(
     let mut skipped: Vec<serde_json::Value> = Vec::new();
     let mut driven_successes = serde_json::Map::new();
     let mut driven_ok = 0usize;
-    let mut untaken: Vec<serde_json::Value> = Vec::new();
+    let mut not_recorded: Vec<serde_json::Value> = Vec::new();
     for task in tasks {
         let injection = if injected(task) {
             injection
@@ -325,7 +325,7 @@ pub fn collect_dataset(
                 if !dagger.records(&e) {
                     // It ended before the expert's takeover (nothing of it is the expert's),
                     // or unsolved where only solved ones are kept.
-                    untaken.push(json!({"task": task.name(), "seed": e.seed, "success": e.success,
+                    not_recorded.push(json!({"task": task.name(), "seed": e.seed, "success": e.success,
                                         "takeover_step": e.takeover_step}));
                     return Ok(());
                 }
@@ -344,6 +344,7 @@ pub fn collect_dataset(
         }
     }
     bar.finish_and_clear();
+    let unrecorded = not_recorded.len();
     let mut meta = json!({
         "generator": "oflow-sim",
         "version": env!("CARGO_PKG_VERSION"),
@@ -359,7 +360,7 @@ pub fn collect_dataset(
     });
     if let Some(dagger) = dagger {
         meta["dagger"] = dagger.provenance(&driven_successes.into());
-        meta["dagger"]["not_recorded"] = untaken.clone().into();
+        meta["dagger"]["not_recorded"] = not_recorded.into();
     }
     writer.write_meta_file(
         "oflow_sim.json",
@@ -373,7 +374,7 @@ pub fn collect_dataset(
         frames: frames_written,
         skipped: skipped.len(),
         driven: tasks.len() * driven_per_task,
-        driven_recorded: tasks.len() * driven_per_task - untaken.len(),
+        driven_recorded: tasks.len() * driven_per_task - unrecorded,
         driven_successes: driven_ok,
     })
 }
